@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# Debian packages the project needs: off-screen OpenGL for MuJoCo's CPU renderer (OSMesa).
+set -euo pipefail
+need=()
+dpkg -s libosmesa6 >/dev/null 2>&1 || need+=(libosmesa6)
+dpkg -s libgl1 >/dev/null 2>&1 || need+=(libgl1)
+if [ ${#need[@]} -gt 0 ]; then
+  if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need[@]}"
+fi
