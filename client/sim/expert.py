@@ -1,0 +1,133 @@
+"""Scripted experts that know the hidden geometry (floor height, bowl depth).
+
+Each expert follows a list of tool-point waypoints at set speeds and emits one 6-D delta
+end-effector action per control step (convention in `ht_service.geometry`: base-frame
+translation, extrinsic XYZ rotation delta left-multiplied). It integrates its own commanded
+pose, as the safety layer chains targets, so its actions are exactly the motion it means; a
+clamp or contact does not make it drift. The slow final approach and the 2 mm press below
+the (known) surface is the behaviour a policy has to learn to do from sound.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from client.sim.tasks import SpatulaTask, SpoonTask, Task
+
+
+def _geometry():
+    from ht_service import geometry
+
+    return geometry
+
+
+def _ry(theta: float) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    """Tool point position (m), pitch about the base y axis from straight down (rad), speed."""
+
+    pos: tuple[float, float, float]
+    pitch: float = 0.0
+    speed_mps: float = 0.05
+    pitch_speed_rps: float = 0.4
+    dwell_s: float = 0.0
+
+
+class WaypointExpert:
+    """Follows waypoints with a commanded pose; `act()` returns the next (6,) action."""
+
+    def __init__(self, waypoints: list[Waypoint], start_pose: np.ndarray, dt: float) -> None:
+        if not waypoints:
+            raise ValueError("waypoints must not be empty")
+        self.waypoints = waypoints
+        self.dt = float(dt)
+        self.pos = np.asarray(start_pose, float)[:3, 3].copy()
+        # Pitch is counted from the start orientation (the tasks start straight down).
+        self.pitch = 0.0
+        self._R0 = np.asarray(start_pose, float)[:3, :3].copy()
+        self.index = 0
+        self._dwell = 0.0
+        self.finished = False
+
+    def pose(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = _ry(self.pitch) @ self._R0
+        T[:3, 3] = self.pos
+        return T
+
+    def act(self) -> np.ndarray:
+        before = self.pose()
+        if not self.finished:
+            wp = self.waypoints[self.index]
+            goal = np.asarray(wp.pos, float)
+            err = goal - self.pos
+            dist = float(np.linalg.norm(err))
+            step = wp.speed_mps * self.dt
+            self.pos = goal.copy() if dist <= step else self.pos + err * (step / dist)
+            dp = wp.pitch - self.pitch
+            pstep = wp.pitch_speed_rps * self.dt
+            self.pitch = wp.pitch if abs(dp) <= pstep else self.pitch + np.sign(dp) * pstep
+            if dist <= step and abs(dp) <= pstep:
+                self._dwell += self.dt
+                if self._dwell >= wp.dwell_s:
+                    self._dwell = 0.0
+                    self.index += 1
+                    if self.index >= len(self.waypoints):
+                        self.finished = True
+        return _geometry().pose_delta(before, self.pose())
+
+
+PRESS_M = 0.002  # how far below the known surface the expert aims (a light, steady contact)
+
+
+def spatula_waypoints(
+    task: SpatulaTask, start: np.ndarray, height_error_m: float = 0.0
+) -> list[Waypoint]:
+    hd = task.hidden
+    fz = hd["floor_z"] + height_error_m
+    x0, y0, _ = start[:3, 3]
+    x_end = task.center[0] + hd["pancake_dx"] + 0.022  # past the centre, short of the stop
+    z = fz - PRESS_M
+    return [
+        Waypoint((x0, y0, fz + 0.012), speed_mps=0.08),
+        Waypoint((x0, y0, z), speed_mps=0.015, dwell_s=0.2),
+        Waypoint((x_end, y0, z), speed_mps=0.04),
+        Waypoint((x_end, y0, fz + 0.02), pitch=-0.03, speed_mps=0.03),
+        Waypoint((x_end - 0.01, y0, fz + 0.07), pitch=-0.03, speed_mps=0.04, dwell_s=0.6),
+    ]
+
+
+def spoon_waypoints(
+    task: SpoonTask, start: np.ndarray, height_error_m: float = 0.0
+) -> list[Waypoint]:
+    hd = task.hidden
+    bz = hd["bottom_z"] + height_error_m
+    x0, y0, _ = start[:3, 3]
+    z = bz - PRESS_M
+    return [
+        Waypoint((x0, y0, bz + 0.012), speed_mps=0.08),
+        Waypoint((x0, y0, z), speed_mps=0.015, dwell_s=0.2),
+        Waypoint((x0 + 0.035, y0, z + 0.001), pitch=-0.45, speed_mps=0.025, pitch_speed_rps=0.35),
+        Waypoint((x0 + 0.035, y0, task.rim_z + 0.05), pitch=-0.45, speed_mps=0.05, dwell_s=0.6),
+    ]
+
+
+def make_expert(task: Task, height_error_m: float = 0.0) -> WaypointExpert:
+    """The expert for the task's current episode (call after `task.reset`).
+    `height_error_m` misjudges the hidden surface height by that much (positive: thinks it is
+    higher), which is what a policy that cannot sense contact does; tests use it to check that
+    the tasks really need the hidden geometry."""
+    start = task.arm.state().ee_pose
+    dt = 1.0 / task.arm.control_rate_hz
+    if isinstance(task, SpatulaTask):
+        return WaypointExpert(spatula_waypoints(task, start, height_error_m), start, dt)
+    if isinstance(task, SpoonTask):
+        return WaypointExpert(spoon_waypoints(task, start, height_error_m), start, dt)
+    raise TypeError(f"no expert for task {type(task).__name__}")

@@ -1,0 +1,272 @@
+"""The simulation core: one MuJoCo model and data, the joint servo setpoint, the microphones and
+the camera, advanced together on simulated time.
+
+Physics steps at 2 ms; the arm is commanded at the control rate (30 Hz) through `SimArm`, which
+sets a joint target reached by linear interpolation over the command's duration (what a joint
+impedance controller fed at 30 Hz does). Each physics step records the tool's contact features
+for the audio synthesiser; camera frames are rendered when their capture time comes. Time only
+moves in `advance_to` (the simulated clock), so a run is deterministic for a given seed however
+slow the machine is.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from client.interfaces import AudioBlock, CameraFrame
+from client.sim.audio import AudioModel, ContactAudioSynth
+
+
+def _import_mujoco():
+    # Off-screen rendering on a machine without a display: OSMesa (Debian libosmesa6), unless the
+    # user chose another backend (egl on a GPU machine).
+    os.environ.setdefault("MUJOCO_GL", "osmesa")
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+    import mujoco
+
+    return mujoco
+
+
+@dataclass(frozen=True)
+class ToolContact:
+    """One tool contact in the current physics step."""
+
+    other_geom: str
+    normal_force_n: float
+    slip_speed_mps: float
+
+
+class Simulation:
+    """MuJoCo model + data + setpoint interpolation + audio + camera on one simulated clock.
+
+    `render_size` is (height, width) of the camera frames, or None for no camera (fast runs);
+    `tool_tcp` is the flange -> tool-point transform the arm reports its pose at."""
+
+    def __init__(
+        self,
+        xml: str,
+        *,
+        tool_tcp: np.ndarray,
+        render_size: tuple[int, int] | None = (480, 640),
+        camera_rate_hz: float = 30.0,
+        jpeg_quality: int = 90,
+        audio_model: AudioModel | None = None,
+        seed: int = 0,
+    ) -> None:
+        mujoco = _import_mujoco()
+        self.mujoco = mujoco
+        self.model = mujoco.MjModel.from_xml_string(xml)
+        self.data = mujoco.MjData(self.model)
+        self.dt = float(self.model.opt.timestep)
+        self.tool_tcp = np.array(tool_tcp, dtype=np.float64)
+        self.audio_model = audio_model or AudioModel()
+        sps = self.audio_model.rate_hz * self.dt
+        if abs(sps - round(sps)) > 1e-9:
+            raise ValueError(
+                f"audio rate {self.audio_model.rate_hz} Hz is not a whole number of samples per "
+                f"physics step {self.dt} s"
+            )
+        self.synth = ContactAudioSynth(self.audio_model, round(sps), seed=seed)
+        self._audio_blocks: list[AudioBlock] = []
+        self._frames: list[CameraFrame] = []
+        self.camera_rate_hz = float(camera_rate_hz)
+        self.jpeg_quality = int(jpeg_quality)
+        self.render_size = render_size
+        self._renderer = None
+        if render_size is not None:
+            h, w = (int(v) for v in render_size)
+            if h <= 0 or w <= 0:
+                raise ValueError(f"render_size must be positive (height, width), got {render_size}")
+            self._renderer = mujoco.Renderer(self.model, h, w)
+        self._next_frame_index = 0
+        self._camera_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, "main")
+        # Arm joints/actuators are the first seven; the tool is the body named "tool".
+        self._tool_body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "tool")
+        self._flange_site = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, "flange")
+        self._tool_geoms = {
+            g for g in range(self.model.ngeom) if self.model.geom_bodyid[g] == self._tool_body
+        }
+        for i in range(7):
+            j = self.model.joint(f"joint{i + 1}")
+            if int(j.qposadr[0]) != i or int(j.dofadr[0]) != i:
+                raise ValueError("the arm's joints must come first in the model (qpos[:7])")
+        self._q_from = self.data.qpos[:7].copy()
+        self._q_to = self._q_from.copy()
+        self._t0 = 0.0
+        self._t1 = 0.0
+        self._prev_tcp_speed = 0.0
+        self._prev_tcp = None
+        self.tool_contacts: list[ToolContact] = []
+        self.tool_force_n = 0.0
+        self.step_hooks: list[Callable[[Simulation], None]] = []
+        self._f6 = np.zeros(6)
+        self._jacp = np.zeros((3, self.model.nv))
+        self._jacp2 = np.zeros((3, self.model.nv))
+
+    # -- state ------------------------------------------------------------------------------
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    @property
+    def q(self) -> np.ndarray:
+        return self.data.qpos[:7].copy()
+
+    @property
+    def dq(self) -> np.ndarray:
+        return self.data.qvel[:7].copy()
+
+    def flange_pose(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = self.data.site_xmat[self._flange_site].reshape(3, 3)
+        T[:3, 3] = self.data.site_xpos[self._flange_site]
+        return T
+
+    def tcp_pose(self) -> np.ndarray:
+        return self.flange_pose() @ self.tool_tcp
+
+    def set_arm(self, q: np.ndarray) -> None:
+        """Teleport the arm to q at rest (episode start) and make q the servo target."""
+        q = np.asarray(q, dtype=np.float64)
+        self.data.qpos[:7] = q
+        self.data.qvel[:7] = 0.0
+        self.data.ctrl[:7] = q
+        self._q_from = q.copy()
+        self._q_to = q.copy()
+        self._t0 = self._t1 = self.time
+        self.mujoco.mj_forward(self.model, self.data)
+        self._prev_tcp = self.tcp_pose()[:3, 3].copy()
+
+    def settle(self, seconds: float) -> None:
+        """Let free objects come to rest before the episode clock starts (no audio, no frames)."""
+        for _ in range(int(round(seconds / self.dt))):
+            self.data.ctrl[:7] = self._q_to
+            self.mujoco.mj_step(self.model, self.data)
+        self.data.time = 0.0
+        self._t0 = self._t1 = 0.0
+        self._prev_tcp = self.tcp_pose()[:3, 3].copy()
+
+    # -- commands ---------------------------------------------------------------------------
+    def command_q(self, q_target: np.ndarray, duration_s: float) -> None:
+        """Move the servo setpoint linearly from where it is now to q_target over duration_s."""
+        self._q_from = self.setpoint()
+        self._q_to = np.asarray(q_target, dtype=np.float64).copy()
+        self._t0 = self.time
+        self._t1 = self.time + max(float(duration_s), self.dt)
+
+    def hold(self) -> None:
+        """Freeze the setpoint where it is now."""
+        q = self.setpoint()
+        self._q_from = q
+        self._q_to = q.copy()
+        self._t0 = self._t1 = self.time
+
+    def setpoint(self) -> np.ndarray:
+        if self._t1 <= self._t0:
+            return self._q_to.copy()
+        a = min(max((self.time - self._t0) / (self._t1 - self._t0), 0.0), 1.0)
+        return self._q_from + a * (self._q_to - self._q_from)
+
+    # -- time -------------------------------------------------------------------------------
+    def advance_to(self, t_s: float) -> None:
+        """Step physics (and microphones and camera) until simulated time reaches t_s."""
+        while self.data.time + 0.5 * self.dt <= t_s:
+            self.step()
+
+    def step(self) -> None:
+        mj = self.mujoco
+        self.data.ctrl[:7] = self.setpoint()
+        mj.mj_step(self.model, self.data)
+        self._contact_features()
+        for hook in self.step_hooks:
+            hook(self)
+        if self._renderer is not None:
+            while self.data.time + 1e-9 >= self._next_frame_index / self.camera_rate_hz:
+                self._render_frame()
+
+    def _contact_features(self) -> None:
+        mj, m, d = self.mujoco, self.model, self.data
+        tcp = self.tcp_pose()[:3, 3]
+        tcp_speed = 0.0 if self._prev_tcp is None else float(np.linalg.norm(tcp - self._prev_tcp))
+        tcp_speed /= self.dt
+        self._prev_tcp = tcp.copy()
+        contacts: list[ToolContact] = []
+        total_f = 0.0
+        slip_weighted = 0.0
+        for i in range(d.ncon):
+            con = d.contact[i]
+            g1, g2 = int(con.geom1), int(con.geom2)
+            if g1 in self._tool_geoms and g2 not in self._tool_geoms:
+                other = g2
+            elif g2 in self._tool_geoms and g1 not in self._tool_geoms:
+                other = g1
+            else:
+                continue
+            mj.mj_contactForce(m, d, i, self._f6)
+            fn = max(float(self._f6[0]), 0.0)
+            point = con.pos
+            mj.mj_jac(m, d, self._jacp, None, point, self._tool_body)
+            v = self._jacp @ d.qvel
+            ob = int(m.geom_bodyid[other])
+            if ob != 0:
+                mj.mj_jac(m, d, self._jacp2, None, point, ob)
+                v = v - self._jacp2 @ d.qvel
+            normal = con.frame[:3]
+            v_t = v - np.dot(v, normal) * normal
+            slip = float(np.linalg.norm(v_t))
+            name = mj.mj_id2name(m, mj.mjtObj.mjOBJ_GEOM, other) or f"geom{other}"
+            contacts.append(ToolContact(name, fn, slip))
+            total_f += fn
+            slip_weighted += fn * slip
+        self.tool_contacts = contacts
+        self.tool_force_n = total_f
+        slip_mean = slip_weighted / total_f if total_f > 1e-9 else 0.0
+        joint_speed = float(np.abs(d.qvel[:7]).sum())
+        self.synth.add_step(total_f, slip_mean, self._prev_tcp_speed, joint_speed)
+        self._prev_tcp_speed = tcp_speed
+
+    def _render_frame(self) -> None:
+        from PIL import Image
+
+        self._renderer.update_scene(self.data, camera=self._camera_id)
+        rgb = self._renderer.render()
+        buf = io.BytesIO()
+        Image.fromarray(rgb).save(buf, format="JPEG", quality=self.jpeg_quality)
+        self._frames.append(CameraFrame(buf.getvalue(), float(self.data.time), self._next_frame_index))
+        self._next_frame_index += 1
+
+    def render_rgb(self) -> np.ndarray:
+        """The camera image of the current state (for figures and checks)."""
+        if self._renderer is None:
+            raise RuntimeError("this simulation was built without a camera (render_size=None)")
+        self._renderer.update_scene(self.data, camera=self._camera_id)
+        return self._renderer.render().copy()
+
+    # -- sensor output ----------------------------------------------------------------------
+    def take_audio(self) -> list[AudioBlock]:
+        """Audio blocks for everything simulated since the last call."""
+        if self.synth.pending_samples:
+            first = self.synth.next_sample_index
+            samples = self.synth.render()
+            self._audio_blocks.append(
+                AudioBlock(samples, first, first / self.audio_model.rate_hz, False)
+            )
+        out, self._audio_blocks = self._audio_blocks, []
+        return out
+
+    def take_frames(self) -> list[CameraFrame]:
+        out, self._frames = self._frames, []
+        return out
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            try:
+                self._renderer.close()
+            except Exception:  # pragma: no cover - GL teardown at interpreter exit
+                pass
+            self._renderer = None

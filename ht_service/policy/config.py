@@ -1,0 +1,308 @@
+"""Model and training configuration: every number of the method is a field here (no torch).
+
+`ModelConfig.paper()` follows DESIGN.md section 1-2 (the paper's network, about 20 M parameters);
+`ModelConfig.tiny()` keeps the same topology with narrow layers and 64-pixel images so it trains in
+seconds on a CPU and exports to a bundle of a few hundred kB.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from ht_service.imaging import ImageSpec
+
+__all__ = ["VARIANTS", "ModelConfig", "TrainConfig", "ByolConfig"]
+
+VARIANTS = ("avid", "scratch", "vision_only", "byola", "frozen_audio", "mlp_fusion")
+
+
+def _from_dict(cls, d: dict[str, Any]):
+    if not isinstance(d, dict):
+        raise TypeError(f"{cls.__name__}.from_dict expects a dict, got {type(d).__name__}")
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(names))
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown fields {unknown}")
+    kwargs: dict[str, Any] = {}
+    for k, v in d.items():
+        if k == "image":
+            kwargs[k] = ImageSpec.from_dict(v)
+        elif isinstance(v, list):
+            kwargs[k] = tuple(v)
+        else:
+            kwargs[k] = v
+    return cls(**kwargs)
+
+
+def _to_dict(obj) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if isinstance(v, ImageSpec):
+            v = {"resize_short": v.resize_short, "crop": v.crop}
+        elif isinstance(v, tuple):
+            v = list(v)
+        out[f.name] = v
+    return out
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The policy network and its inputs."""
+
+    variant: str = "avid"
+    # outputs
+    horizon: int = 8  # H predicted actions (must cover h + serving latency in steps)
+    default_h: int = 2  # actions executed before re-planning
+    action_dim: int = 6
+    control_rate_hz: float = 30.0
+    # inputs
+    frame_offsets: tuple[int, ...] = (-45, -30, -15, 0)  # in frames at frame_rate_hz
+    frame_rate_hz: float = 30.0
+    image: ImageSpec = field(default_factory=ImageSpec)
+    frontend_preset: str = "paper16k"  # audio features (ht_service.frontend preset)
+    byola_frontend_preset: str = "byola16k"  # used instead when variant == "byola"
+    # vision encoder: R3M ResNet-18 (torchvision layout); width 64 is the real network
+    vision_width: int = 64
+    # audio encoder: AVID Conv2D depth 10; width 64 is the real network (64-64-128-256-512)
+    audio_width: int = 64
+    # BYOL-A AudioNTT2020 encoder (variant byola)
+    byola_channels: int = 64
+    byola_dim: int = 2048
+    byola_dropout: float = 0.3
+    byola_n_mels: int = 64
+    # fusion
+    embed_dim: int = 512  # token width d (encoder outputs are projected to it if they differ)
+    n_heads: int = 8
+    ff_expansion: int = 1
+    n_layers: int = 1
+    head_hidden: int = 512
+    dropout: float = 0.5  # on the linear layers of the head and the transformer block
+    mlp_fusion_hidden: int | None = None  # None: sized to match the transformer's parameters
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        for name in (
+            "horizon",
+            "default_h",
+            "action_dim",
+            "vision_width",
+            "audio_width",
+            "byola_channels",
+            "byola_dim",
+            "byola_n_mels",
+            "embed_dim",
+            "n_heads",
+            "ff_expansion",
+            "n_layers",
+            "head_hidden",
+        ):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+                raise ValueError(f"ModelConfig.{name} must be a positive int, got {v!r}")
+        if self.default_h > self.horizon:
+            raise ValueError(
+                f"default_h ({self.default_h}) must not exceed horizon ({self.horizon})"
+            )
+        if self.embed_dim % self.n_heads:
+            raise ValueError(
+                f"embed_dim ({self.embed_dim}) must be divisible by n_heads ({self.n_heads})"
+            )
+        if not self.frame_offsets or any(not isinstance(o, int) for o in self.frame_offsets):
+            raise ValueError(f"frame_offsets must be ints, got {self.frame_offsets!r}")
+        if list(self.frame_offsets) != sorted(self.frame_offsets) or self.frame_offsets[-1] > 0:
+            raise ValueError(
+                f"frame_offsets must be increasing and end at or before 0, got {self.frame_offsets}"
+            )
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout!r}")
+        if self.byola_n_mels % 8:
+            raise ValueError(f"byola_n_mels must be a multiple of 8, got {self.byola_n_mels}")
+
+    # -- presets ---------------------------------------------------------------------------
+    @classmethod
+    def paper(cls, variant: str = "avid", **overrides: Any) -> ModelConfig:
+        return cls(variant=variant, **overrides)
+
+    @classmethod
+    def tiny(cls, variant: str = "avid", **overrides: Any) -> ModelConfig:
+        base = dict(
+            image=ImageSpec(resize_short=72, crop=64),
+            vision_width=8,
+            audio_width=8,
+            byola_channels=8,
+            byola_dim=64,
+            embed_dim=64,
+            n_heads=4,
+            head_hidden=64,
+            dropout=0.1,
+        )
+        base.update(overrides)
+        return cls(variant=variant, **base)
+
+    @classmethod
+    def named(cls, name: str, variant: str = "avid", **overrides: Any) -> ModelConfig:
+        if name == "paper":
+            return cls.paper(variant, **overrides)
+        if name == "tiny":
+            return cls.tiny(variant, **overrides)
+        raise ValueError(f"config name must be 'paper' or 'tiny', got {name!r}")
+
+    # -- derived ---------------------------------------------------------------------------
+    @property
+    def has_audio(self) -> bool:
+        return self.variant != "vision_only"
+
+    @property
+    def n_tokens(self) -> int:
+        return len(self.frame_offsets) + (1 if self.has_audio else 0)
+
+    @property
+    def n_frames_in(self) -> int:
+        return len(self.frame_offsets)
+
+    @property
+    def audio_preset(self) -> str:
+        return self.byola_frontend_preset if self.variant == "byola" else self.frontend_preset
+
+    @property
+    def vision_dim(self) -> int:
+        return 8 * self.vision_width  # ResNet-18's last stage has 8x the stem width
+
+    @property
+    def audio_dim(self) -> int:
+        return 8 * self.audio_width  # AVID Conv2D's last block has 8x the stem width
+
+    def replace(self, **changes: Any) -> ModelConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return _to_dict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
+        return _from_dict(cls, d)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Behaviour-cloning recipe. Defaults are the paper's."""
+
+    batch_size: int = 64
+    epochs: int = 100
+    patience: int = 15  # early stopping on validation loss
+    lr: float = 1e-3  # Adam, cosine-annealed to eta_min over `epochs`
+    eta_min: float = 0.0
+    weight_decay: float = 0.0
+    val_fraction: float = 0.2  # share of episodes held out (split by episode)
+    min_val_episodes: int = 1
+    seed: int = 0
+    grad_clip: float | None = None
+    num_threads: int | None = None  # torch CPU threads (None: torch's default)
+    frame_cache_bytes: int = 8 << 30  # decoded, resized frames kept in memory up to this
+    decode_threads: int = 4
+    action_std_floor: float = 1e-6  # an action dim that never varies is scaled by 1
+    audio_std_floor: float = 1e-3
+    # image augmentation, applied to a whole sample (its 4 frames alike) with probability aug_p:
+    # a random crop instead of the centre crop, and ColorJitter(brightness, contrast, saturation,
+    # hue)
+    aug_p: float = 0.5
+    color_jitter: tuple[float, float, float, float] = (0.3, 0.3, 0.1, 0.2)
+
+    def __post_init__(self) -> None:
+        for name in ("batch_size", "epochs", "patience"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+                raise ValueError(f"TrainConfig.{name} must be a positive int, got {v!r}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction!r}")
+        if self.lr <= 0:
+            raise ValueError(f"lr must be positive, got {self.lr!r}")
+        if not 0.0 <= self.aug_p <= 1.0 or len(self.color_jitter) != 4:
+            raise ValueError(f"aug_p/color_jitter invalid: {self.aug_p!r}, {self.color_jitter!r}")
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> TrainConfig:
+        return cls(**overrides)
+
+    @classmethod
+    def tiny(cls, **overrides: Any) -> TrainConfig:
+        base = dict(batch_size=16, epochs=10, patience=10, lr=3e-3)
+        base.update(overrides)
+        return cls(**base)
+
+    @classmethod
+    def named(cls, name: str, **overrides: Any) -> TrainConfig:
+        if name == "paper":
+            return cls.paper(**overrides)
+        if name == "tiny":
+            return cls.tiny(**overrides)
+        raise ValueError(f"config name must be 'paper' or 'tiny', got {name!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return _to_dict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        return _from_dict(cls, d)
+
+
+@dataclass(frozen=True)
+class ByolConfig:
+    """BYOL-A in-domain pre-training. Defaults: BYOL-A v1 (and the paper's batch 1024)."""
+
+    epochs: int = 100
+    batch_size: int = 1024
+    lr: float = 3e-4
+    seed: int = 42
+    feature_d: int = 2048
+    channels: int = 64
+    n_mels: int = 64
+    proj_size: int = 256
+    proj_dim: int = 4096
+    ema_decay: float = 0.99
+    mixup_ratio: float = 0.4
+    mixup_memory: int = 2048
+    virtual_crop_scale: tuple[float, float] = (1.0, 1.5)
+    freq_scale: tuple[float, float] = (0.6, 1.5)
+    time_scale: tuple[float, float] = (0.6, 1.5)
+    running_norm_epochs: int = 10  # running normalisation is updated for this many epochs
+    log_eps: float = 1.1920928955078125e-07  # float32 eps, as BYOL-A's log(x + eps)
+    frontend_preset: str = "byola16k"
+    windows_per_step: int = 1  # one window per control step of every episode
+    num_threads: int | None = None
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> ByolConfig:
+        return cls(**overrides)
+
+    @classmethod
+    def tiny(cls, **overrides: Any) -> ByolConfig:
+        base = dict(
+            epochs=2, batch_size=32, feature_d=64, channels=8, proj_size=32, proj_dim=64,
+            mixup_memory=64,
+        )  # fmt: skip
+        base.update(overrides)
+        return cls(**base)
+
+    @classmethod
+    def named(cls, name: str, **overrides: Any) -> ByolConfig:
+        if name == "paper":
+            return cls.paper(**overrides)
+        if name == "tiny":
+            return cls.tiny(**overrides)
+        raise ValueError(f"config name must be 'paper' or 'tiny', got {name!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return _to_dict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ByolConfig:
+        return _from_dict(cls, d)

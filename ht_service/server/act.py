@@ -1,0 +1,249 @@
+"""``POST /v1/act``: single-shot inference over HTTP (msgpack or multipart; docs/protocol.md §4)."""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any
+
+import numpy as np
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse, Response
+from starlette.datastructures import UploadFile
+
+from ht_service import wire
+from ht_service.server.errors import ApiError
+from ht_service.server.inputs import (
+    InputError,
+    audio_from_pcm,
+    check_audio_array,
+    check_channel_mask,
+    check_dtype,
+    check_request_id,
+    decode_image,
+    frames_list,
+    opt_float,
+    req_int,
+)
+from ht_service.server.pool import PoolBusy
+
+__all__ = ["install_act", "limited_request", "read_body"]
+
+MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
+
+
+def _content_length(request: Request) -> int | None:
+    raw = request.headers.get("content-length")
+    if raw is None:
+        return None
+    try:
+        return int(raw)
+    except ValueError:
+        raise ApiError(400, "bad_request", f"Content-Length {raw!r} is not an integer") from None
+
+
+def limited_request(request: Request, limit: int) -> Request:
+    """A copy of ``request`` whose body stream raises 413 past ``limit`` bytes (checked from
+    Content-Length up front, and while reading for chunked bodies)."""
+    length = _content_length(request)
+    if length is not None and length > limit:
+        raise ApiError(413, "too_large", f"request body of {length} bytes exceeds {limit}")
+    seen = 0
+    receive = request.receive
+
+    async def limited_receive() -> Any:
+        nonlocal seen
+        message = await receive()
+        if message["type"] == "http.request":
+            seen += len(message.get("body", b""))
+            if seen > limit:
+                raise ApiError(413, "too_large", f"request body exceeds {limit} bytes")
+        return message
+
+    return Request(request.scope, limited_receive)
+
+
+async def read_body(request: Request, limit: int) -> bytes:
+    return await limited_request(request, limit).body()
+
+
+def _media_type(request: Request) -> str:
+    return request.headers.get("content-type", "").split(";")[0].strip().lower()
+
+
+def _parse_msgpack(body: bytes, limit: int, max_pixels: int, n_frames: int) -> dict[str, Any]:
+    try:
+        msg = wire.unpack(body, max_bytes=limit)
+    except wire.MessageTooLarge as exc:
+        raise ApiError(413, "too_large", str(exc)) from None
+    except wire.WireError as exc:
+        raise ApiError(400, "bad_msgpack", str(exc)) from None
+    if not isinstance(msg, dict):
+        raise ApiError(400, "bad_message", "the body must be a msgpack map")
+    rate = req_int(msg, "audio_rate_hz", 8000, 192000)
+    has_audio, has_pcm = "audio" in msg, "pcm" in msg
+    if has_audio and has_pcm:
+        raise InputError("audio", "give one of 'audio' and 'pcm', not both")
+    samples = None
+    if has_pcm:
+        channels = req_int(msg, "audio_channels", 1, 16)
+        dtype = check_dtype(msg.get("audio_dtype"))
+        samples = audio_from_pcm(msg["pcm"], channels, dtype)
+    elif has_audio:
+        samples = check_audio_array(msg["audio"], None, None)
+    frames = frames_list(msg.get("frames"), n_frames, max_pixels)
+    channels = None if samples is None else samples.shape[1]
+    mask = None
+    if msg.get("channel_mask") is not None:
+        if channels is None:
+            raise InputError("channel_mask", "given without audio")
+        mask = check_channel_mask(msg.get("channel_mask"), channels)
+    return {
+        "samples": samples,
+        "rate": rate,
+        "frames": frames,
+        "channel_mask": mask,
+        "observation_time": opt_float(msg, "observation_time"),
+        "request_id": check_request_id(msg.get("request_id")),
+    }
+
+
+async def _parse_multipart(
+    request: Request, limit: int, max_pixels: int, n_frames: int
+) -> dict[str, Any]:
+    try:
+        form = await limited_request(request, limit).form(max_files=n_frames + 1, max_fields=4)
+    except ApiError:
+        raise
+    except Exception as exc:  # starlette raises MultiPartException / HTTPException variants
+        raise ApiError(400, "bad_message", f"unreadable multipart body: {exc}") from None
+    meta_raw = form.get("meta")
+    if meta_raw is None:
+        raise InputError("meta", "the 'meta' part (a JSON object) is required")
+    if isinstance(meta_raw, UploadFile):
+        meta_raw = (await meta_raw.read()).decode("utf-8", errors="replace")
+    try:
+        meta = json.loads(meta_raw)
+    except json.JSONDecodeError as exc:
+        raise ApiError(400, "bad_json", f"meta: not valid JSON: {exc}", "meta") from None
+    if not isinstance(meta, dict):
+        raise InputError("meta", "must be a JSON object")
+    rate = req_int(meta, "audio_rate_hz", 8000, 192000)
+    channels = req_int(meta, "audio_channels", 1, 16)
+    dtype = check_dtype(meta.get("audio_dtype"))
+    audio_part = form.get("audio")
+    samples = None
+    if audio_part is not None:
+        pcm = await audio_part.read() if isinstance(audio_part, UploadFile) else audio_part.encode()
+        samples = audio_from_pcm(pcm, channels, dtype, "audio")
+    frame_shape = meta.get("frame_shape")
+    frames = []
+    for i in range(n_frames):
+        part = form.get(f"frame{i}")
+        if not isinstance(part, UploadFile):
+            raise InputError(f"frame{i}", "file part is required (oldest frame first)")
+        data = await part.read()
+        if (part.content_type or "").lower() == "application/octet-stream" and frame_shape:
+            if (
+                not isinstance(frame_shape, list)
+                or len(frame_shape) != 3
+                or frame_shape[2] != 3
+                or not all(isinstance(x, int) and x > 0 for x in frame_shape)
+            ):
+                raise InputError("frame_shape", f"must be [H, W, 3], got {frame_shape!r}")
+            h, w, _ = frame_shape
+            if len(data) != h * w * 3:
+                raise InputError(f"frame{i}", f"has {len(data)} bytes, [{h}, {w}, 3] needs {h * w * 3}")
+            arr = np.frombuffer(data, np.uint8).reshape(h, w, 3)
+            frames.append(decode_image(arr, max_pixels, f"frame{i}"))
+        else:
+            frames.append(decode_image(data, max_pixels, f"frame{i}"))
+    mask = check_channel_mask(meta.get("channel_mask"), channels)
+    return {
+        "samples": samples,
+        "rate": rate,
+        "frames": frames,
+        "channel_mask": mask,
+        "observation_time": opt_float(meta, "observation_time"),
+        "request_id": check_request_id(meta.get("request_id")),
+    }
+
+
+def _wants_msgpack(accept: str, media: str) -> bool:
+    """msgpack if Accept names it; JSON if Accept names JSON; else the request's own type."""
+    a = accept.lower()
+    if any(t in a for t in MSGPACK_TYPES):
+        return True
+    if "application/json" in a:
+        return False
+    return media in MSGPACK_TYPES
+
+
+def install_act(app: FastAPI, state: Any, auth: Any) -> None:
+    settings = state.settings
+
+    @app.post("/v1/act", dependencies=[auth])
+    async def act(request: Request) -> Response:
+        received = time.perf_counter()
+        policy = state.policy
+        if policy is None or not state.ready:
+            raise ApiError(503, "not_ready", f"server not ready: {state.not_ready_reason}")
+        media = _media_type(request)
+        n_frames = len(policy.frame_offsets)
+        try:
+            if media in MSGPACK_TYPES:
+                body = await read_body(request, settings.max_message_bytes)
+                parsed = _parse_msgpack(
+                    body, settings.max_message_bytes, settings.max_frame_pixels, n_frames
+                )
+            elif media == "multipart/form-data":
+                parsed = await _parse_multipart(
+                    request, settings.max_message_bytes, settings.max_frame_pixels, n_frames
+                )
+            else:
+                raise ApiError(
+                    415,
+                    "unsupported_media_type",
+                    f"Content-Type {media or '(none)'!r}: send application/msgpack or "
+                    "multipart/form-data",
+                )
+        except InputError as exc:
+            code = exc.code if exc.status != 413 else "too_large"
+            raise ApiError(exc.status, code, str(exc), exc.field) from None
+        if policy.uses_audio and parsed["samples"] is None:
+            raise ApiError(400, "bad_audio", "audio is required by this bundle", "audio")
+        if parsed["samples"] is not None and parsed["samples"].shape[0] == 0:
+            raise ApiError(422, "invalid_value", "audio holds no samples", "audio")
+        try:
+            res = await state.pool.run(
+                "act",
+                policy.act_detailed,
+                parsed["frames"],
+                parsed["samples"],
+                parsed["rate"],
+                parsed["channel_mask"],
+            )
+        except PoolBusy as exc:
+            raise ApiError(429, "busy", str(exc)) from None
+        except ValueError as exc:
+            raise ApiError(422, "invalid_value", str(exc)) from None
+        out = res.value
+        timings = dict(out.timings)
+        timings["queue_ms"] = res.queue_s * 1e3
+        timings["compute_ms"] = res.compute_s * 1e3
+        timings["total_ms"] = (time.perf_counter() - received) * 1e3
+        actions = np.asarray(out.actions, dtype=np.float32)
+        reply = {
+            "request_id": parsed["request_id"],
+            "observation_time": parsed["observation_time"],
+            "actions": actions,
+            "horizon": policy.horizon,
+            "h": policy.default_h,
+            "control_dt_s": 1.0 / policy.control_rate_hz,
+            "audio_real_fraction": float(out.audio_real_fraction),
+            "timings": timings,
+        }
+        if _wants_msgpack(request.headers.get("accept", ""), media):
+            return Response(wire.pack(reply), media_type="application/msgpack")
+        reply["actions"] = actions.tolist()
+        return JSONResponse(reply)

@@ -1,0 +1,298 @@
+"""The FastAPI app behind ``uvicorn ht_service:app`` (docs/serving.md, docs/protocol.md)."""
+
+from __future__ import annotations
+
+import contextlib
+import hmac
+import logging
+import threading
+import time
+from collections.abc import AsyncIterator, Callable
+from pathlib import Path
+from typing import Any
+
+from fastapi import Depends, FastAPI, Request, WebSocket
+from fastapi.responses import JSONResponse, Response
+
+from ht_service.bundle import DEFAULT_BUNDLE_DIR, BundleError, load_manifest, verify_bundle
+from ht_service.server.errors import ApiError, install_error_handlers
+from ht_service.server.metrics import Metrics
+from ht_service.server.pool import InferencePool
+from ht_service.server.settings import Settings, bind_is_loopback, detect_bind_host
+
+log = logging.getLogger("ht_service.server")
+
+__all__ = ["ServiceState", "create_app"]
+
+PolicyFactory = Callable[[Path, Settings], Any]
+
+
+def _default_policy_factory(bundle_dir: Path, settings: Settings) -> Any:
+    from ht_service.runtime import BundlePolicy
+
+    return BundlePolicy(bundle_dir, threads=settings.ort_threads, verify=False)
+
+
+def _is_loopback_addr(addr: Any) -> bool:
+    if not addr:
+        return True  # in-process transports (tests) have no socket address
+    host = addr[0] if isinstance(addr, (list, tuple)) else addr
+    return bind_is_loopback(str(host))
+
+
+class ServiceState:
+    """Everything the endpoints share: settings, the loaded policy, the pool, the jobs."""
+
+    def __init__(self, settings: Settings, policy_factory: PolicyFactory | None = None) -> None:
+        self.settings = settings
+        self.metrics = Metrics()
+        self.pool = InferencePool(
+            settings.infer_workers, settings.max_queue, self.metrics, settings.debug_infer_delay_s
+        )
+        self.policy_factory = policy_factory or _default_policy_factory
+        self.default_bundle = settings.bundle is None
+        self.bundle_dir = (settings.bundle or DEFAULT_BUNDLE_DIR).resolve()
+        self.policy: Any = None
+        self.manifest: dict[str, Any] | None = None
+        self.ready = False
+        self.not_ready_reason = "loading the bundle"
+        self.sessions = 0
+        self.audio_window_s: float | None = None
+        self.started = time.time()
+        self.jobs: Any = None
+        self._token = settings.token.encode("utf-8") if settings.token else None
+
+    # -- auth ----------------------------------------------------------------------------
+
+    def token_ok(self, given: str) -> bool:
+        if self._token is None:
+            return True
+        return hmac.compare_digest(given.encode("utf-8"), self._token)
+
+    def _remote_without_token(self, scope: dict[str, Any]) -> bool:
+        if self._token is not None or self.settings.allow_remote:
+            return False
+        return not (_is_loopback_addr(scope.get("server")) and _is_loopback_addr(scope.get("client")))
+
+    def http_auth(self, request: Request) -> None:
+        """Dependency for every endpoint but /healthz."""
+        if self._remote_without_token(request.scope):
+            raise ApiError(
+                403,
+                "forbidden",
+                "this server has no token and only answers loopback clients; "
+                "set HT_TOKEN (or HT_ALLOW_REMOTE=1)",
+            )
+        if self._token is None:
+            return
+        header = request.headers.get("authorization", "")
+        scheme, _, value = header.partition(" ")
+        if scheme.lower() != "bearer" or not value or not self.token_ok(value.strip()):
+            self.metrics.errors_total.labels(kind="unauthorized").inc()
+            raise ApiError(
+                401,
+                "unauthorized",
+                "missing or bad bearer token (header 'Authorization: Bearer <token>')",
+                headers={"WWW-Authenticate": "Bearer"},
+            )
+
+    def ws_auth(self, ws: WebSocket) -> str:
+        """'ok', 'bad' (wrong header token), 'remote' or 'need_hello' (token must be in hello)."""
+        if self._remote_without_token(ws.scope):
+            return "remote"
+        if self._token is None:
+            return "ok"
+        header = ws.headers.get("authorization")
+        if header is None:
+            return "need_hello"
+        scheme, _, value = header.partition(" ")
+        if scheme.lower() == "bearer" and value and self.token_ok(value.strip()):
+            return "ok"
+        return "bad"
+
+    # -- loading -------------------------------------------------------------------------
+
+    def check_bind(self) -> None:
+        host = detect_bind_host(self.settings)
+        if not bind_is_loopback(host) and self._token is None and not self.settings.allow_remote:
+            raise RuntimeError(
+                f"refusing to serve on {host!r} (beyond loopback) without a token: "
+                "set HT_TOKEN, or HT_ALLOW_REMOTE=1 to allow it explicitly"
+            )
+
+    def verify(self) -> None:
+        """Fast, synchronous checks at startup: a bad HT_BUNDLE fails the start at once."""
+        d = self.bundle_dir
+        if self.default_bundle and not (d / "manifest.json").is_file():
+            raise BundleError(
+                f"no HT_BUNDLE set and the default bundle {d} is missing; "
+                "build it with `ht bundle build-default` or set HT_BUNDLE"
+            )
+        if self.settings.verify_bundle:
+            report = verify_bundle(d, check_graphs=False)
+            if not report.ok:
+                raise BundleError(f"bundle {d} failed verification: {'; '.join(report.problems)}")
+        self.manifest = load_manifest(d)
+
+    def load(self) -> None:
+        """Slow part (in a thread): ONNX Runtime sessions and a warm-up inference."""
+        try:
+            t0 = time.perf_counter()
+            policy = self.policy_factory(self.bundle_dir, self.settings)
+            policy.warm_up()
+            with contextlib.suppress(Exception):
+                self.audio_window_s = float(policy.audio_window_s)
+            self.policy = policy
+            self.ready = True
+            self.not_ready_reason = ""
+            log.info(
+                "bundle %s loaded and warmed up in %.2f s (variant %s, H=%d, id %s)%s",
+                self.bundle_dir,
+                time.perf_counter() - t0,
+                policy.variant,
+                policy.horizon,
+                policy.bundle_id[:12],
+                " [DEFAULT BUNDLE: a tiny model trained on synthetic episodes; "
+                "set HT_BUNDLE to serve your own]"
+                if self.default_bundle
+                else "",
+            )
+        except Exception as exc:
+            self.not_ready_reason = f"bundle failed to load: {type(exc).__name__}: {exc}"
+            log.exception("bundle failed to load")
+
+
+def create_app(
+    settings: Settings | None = None, policy_factory: PolicyFactory | None = None
+) -> FastAPI:
+    """Build the app. ``settings`` default to the environment (HT_*); ``policy_factory`` is a
+    seam for tests (it must return an object with BundlePolicy's interface)."""
+    settings = settings or Settings.from_env()
+    state = ServiceState(settings, policy_factory)
+
+    @contextlib.asynccontextmanager
+    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        state.check_bind()
+        state.verify()
+        if state.default_bundle:
+            log.warning(
+                "HT_BUNDLE is not set: serving the DEFAULT bundle %s (tiny synthetic-data model, "
+                "for trying the service out only)",
+                state.bundle_dir,
+            )
+        from ht_service.server.jobs import JobManager
+
+        state.jobs = JobManager(state)
+        loader = threading.Thread(target=state.load, name="ht-load", daemon=True)
+        loader.start()
+        try:
+            yield
+        finally:
+            state.jobs.shutdown()
+            state.pool.shutdown()
+
+    app = FastAPI(
+        title="hearing-touch policy server",
+        version="1",
+        lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
+        openapi_url=None,
+    )
+    app.state.ht = state
+    install_error_handlers(app)
+
+    @app.middleware("http")
+    async def _metrics_mw(request: Request, call_next: Any) -> Response:
+        t0 = time.perf_counter()
+        status = 500
+        try:
+            response = await call_next(request)
+            status = response.status_code
+            return response
+        finally:
+            path = request.url.path
+            endpoint = "/v1/score/{job}" if path.startswith("/v1/score/") else path
+            if endpoint not in _KNOWN_PATHS:
+                endpoint = "other"
+            state.metrics.request_seconds.labels(endpoint=endpoint).observe(
+                time.perf_counter() - t0
+            )
+            state.metrics.requests_total.labels(endpoint=endpoint, status=str(status)).inc()
+
+    auth = Depends(state.http_auth)
+
+    @app.get("/healthz")
+    async def healthz() -> dict[str, Any]:
+        return {"status": "ok"}
+
+    @app.get("/readyz", dependencies=[auth])
+    async def readyz() -> JSONResponse:
+        if state.ready:
+            return JSONResponse(
+                {
+                    "ready": True,
+                    "bundle_id": state.policy.bundle_id,
+                    "default_bundle": state.default_bundle,
+                }
+            )
+        return JSONResponse({"ready": False, "reason": state.not_ready_reason}, status_code=503)
+
+    @app.get("/metrics", dependencies=[auth])
+    async def metrics() -> Response:
+        return Response(state.metrics.render(), media_type="text/plain; version=0.0.4")
+
+    @app.get("/v1/model", dependencies=[auth])
+    async def model() -> dict[str, Any]:
+        if state.manifest is None:
+            raise ApiError(503, "not_ready", state.not_ready_reason)
+        from ht_service.bundle import bundle_id
+        from ht_service.server.stream import PROTOCOL_VERSION
+
+        out = dict(state.manifest)
+        out["serving"] = {
+            "bundle_id": bundle_id(state.bundle_dir),
+            "bundle_path": str(state.bundle_dir),
+            "default_bundle": state.default_bundle,
+            "default_bundle_note": (
+                "the committed default bundle: a tiny model trained briefly on synthetic "
+                "episodes, for checking the plumbing only; set HT_BUNDLE to serve your own"
+                if state.default_bundle
+                else None
+            ),
+            "ready": state.ready,
+            "protocol": PROTOCOL_VERSION,
+            "limits": {
+                "max_message_bytes": settings.max_message_bytes,
+                "max_upload_bytes": settings.max_upload_bytes,
+                "max_frame_pixels": settings.max_frame_pixels,
+                "max_sessions": settings.max_sessions,
+            },
+        }
+        return out
+
+    from ht_service.server.act import install_act
+    from ht_service.server.jobs import install_jobs
+
+    install_act(app, state, auth)
+    install_jobs(app, state, auth)
+
+    @app.websocket("/v1/stream")
+    async def stream(ws: WebSocket) -> None:
+        from ht_service.server.stream import StreamHandler
+
+        await StreamHandler(ws, state).run()
+
+    return app
+
+
+_KNOWN_PATHS = {
+    "/healthz",
+    "/readyz",
+    "/metrics",
+    "/v1/model",
+    "/v1/act",
+    "/v1/score",
+    "/v1/score/{job}",
+}
+

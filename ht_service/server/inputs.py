@@ -1,0 +1,186 @@
+"""Validation of client inputs (audio blocks, frames, ids), shared by HTTP and WebSocket.
+
+Every check raises :class:`InputError` with the field name and what was wrong, so the HTTP side
+answers a 4xx JSON error and the WebSocket side a close code with a reason.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "AUDIO_DTYPES",
+    "InputError",
+    "audio_from_pcm",
+    "check_audio_array",
+    "check_channel_mask",
+    "check_dtype",
+    "check_request_id",
+    "decode_image",
+    "frames_list",
+    "opt_float",
+    "req_float",
+    "req_int",
+]
+
+AUDIO_DTYPES = ("int16", "uint16", "int32", "float32")
+MAX_CHANNELS = 16
+MIN_RATE, MAX_RATE = 8000, 192000
+
+
+class InputError(ValueError):
+    """Bad client input. ``status`` is the HTTP status, ``code`` the error code."""
+
+    def __init__(self, field: str, message: str, status: int = 400, code: str = "bad_field"):
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.status = status
+        self.code = code
+
+
+def req_int(d: dict[str, Any], key: str, lo: int, hi: int) -> int:
+    v = d.get(key)
+    if v is None:
+        raise InputError(key, "is required")
+    if not isinstance(v, int) or isinstance(v, bool):
+        raise InputError(key, f"must be an int, got {type(v).__name__}")
+    if not lo <= v <= hi:
+        raise InputError(key, f"must be in {lo}..{hi}, got {v}", 422, "invalid_value")
+    return v
+
+
+def req_float(d: dict[str, Any], key: str, lo: float = -math.inf, hi: float = math.inf) -> float:
+    v = d.get(key)
+    if v is None:
+        raise InputError(key, "is required")
+    return _as_float(key, v, lo, hi)
+
+
+def opt_float(d: dict[str, Any], key: str) -> float | None:
+    v = d.get(key)
+    return None if v is None else _as_float(key, v, -math.inf, math.inf)
+
+
+def _as_float(key: str, v: Any, lo: float, hi: float) -> float:
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        raise InputError(key, f"must be a number, got {type(v).__name__}")
+    f = float(v)
+    if not math.isfinite(f):
+        raise InputError(key, f"must be finite, got {f}", 422, "invalid_value")
+    if not lo <= f <= hi:
+        raise InputError(key, f"must be in {lo}..{hi}, got {f}", 422, "invalid_value")
+    return f
+
+
+def check_request_id(v: Any, key: str = "request_id") -> int | str | None:
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, str)):
+        raise InputError(key, f"must be an int or a string, got {type(v).__name__}")
+    if isinstance(v, str) and len(v) > 128:
+        raise InputError(key, f"must be at most 128 characters, got {len(v)}")
+    if isinstance(v, int) and not -(2**63) <= v < 2**63:
+        raise InputError(key, "int out of the 64-bit range")
+    return v
+
+
+def check_dtype(v: Any, key: str = "audio_dtype") -> str:
+    if not isinstance(v, str) or v not in AUDIO_DTYPES:
+        raise InputError(
+            key, f"must be one of {list(AUDIO_DTYPES)}, got {v!r}", 422, "invalid_value"
+        )
+    return v
+
+
+def check_channel_mask(v: Any, channels: int, key: str = "channel_mask") -> list[bool] | None:
+    if v is None:
+        return None
+    if not isinstance(v, (list, tuple)) or not all(isinstance(x, bool) for x in v):
+        raise InputError(key, "must be a list of booleans")
+    if len(v) != channels:
+        raise InputError(key, f"has {len(v)} entries for {channels} channels", 422, "invalid_value")
+    if not any(v):
+        raise InputError(key, "masks every channel", 422, "invalid_value")
+    return list(v)
+
+
+def audio_from_pcm(pcm: Any, channels: int, dtype: str, key: str = "pcm") -> np.ndarray:
+    """Interleaved little-endian PCM bytes -> (n, channels) array of ``dtype``."""
+    if not isinstance(pcm, (bytes, bytearray, memoryview)):
+        raise InputError(key, f"must be bytes, got {type(pcm).__name__}")
+    dt = np.dtype(dtype).newbyteorder("<")
+    frame = channels * dt.itemsize
+    if len(pcm) % frame != 0:
+        raise InputError(
+            key, f"has {len(pcm)} bytes, not a multiple of {channels} channels x {dt.itemsize} B"
+        )
+    arr = np.frombuffer(bytes(pcm), dtype=dt).reshape(-1, channels)
+    return arr.astype(arr.dtype.newbyteorder("="), copy=False)
+
+
+def check_audio_array(
+    arr: Any, channels: int | None, dtype: str | None, key: str = "audio"
+) -> np.ndarray:
+    """An nd audio field: (n, C) (or (n,) mono) of an allowed capture dtype."""
+    if not isinstance(arr, np.ndarray):
+        raise InputError(key, f"must be an array ({{'__nd__': ...}}), got {type(arr).__name__}")
+    if arr.dtype.name not in AUDIO_DTYPES:
+        raise InputError(key, f"dtype {arr.dtype.name} is not one of {list(AUDIO_DTYPES)}")
+    if dtype is not None and arr.dtype.name != dtype:
+        raise InputError(key, f"dtype {arr.dtype.name} differs from the declared {dtype}")
+    if arr.ndim == 1:
+        arr = arr[:, None]
+    if arr.ndim != 2:
+        raise InputError(key, f"expected 2-D (samples, channels), got shape {arr.shape}")
+    if channels is not None and arr.shape[1] != channels:
+        raise InputError(key, f"has {arr.shape[1]} channels, the session declared {channels}")
+    if not 1 <= arr.shape[1] <= MAX_CHANNELS:
+        raise InputError(key, f"has {arr.shape[1]} channels, allowed 1..{MAX_CHANNELS}")
+    if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+        raise InputError(key, "holds NaN or infinite samples")
+    return arr
+
+
+def decode_image(v: Any, max_pixels: int, key: str = "frame") -> np.ndarray:
+    """A frame field: image bytes (JPEG/PNG) or nd uint8 (H, W, 3) -> RGB uint8 (H, W, 3).
+
+    The pixel count is checked from the image header before decoding (no decompression bombs).
+    """
+    if isinstance(v, np.ndarray):
+        if v.dtype != np.uint8 or v.ndim != 3 or v.shape[2] != 3:
+            raise InputError(key, f"raw frames must be uint8 (H, W, 3), got {v.dtype} {v.shape}")
+        if v.shape[0] * v.shape[1] > max_pixels:
+            raise InputError(key, f"{v.shape[1]}x{v.shape[0]} exceeds {max_pixels} pixels", 413)
+        if v.shape[0] == 0 or v.shape[1] == 0:
+            raise InputError(key, f"empty image {v.shape}")
+        return v
+    if not isinstance(v, (bytes, bytearray, memoryview)):
+        raise InputError(key, f"must be image bytes or a uint8 array, got {type(v).__name__}")
+    from PIL import Image, UnidentifiedImageError
+
+    data = bytes(v)
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            w, h = im.size
+            if w * h > max_pixels:
+                raise InputError(key, f"{w}x{h} exceeds {max_pixels} pixels", 413, "too_large")
+            rgb = np.asarray(im.convert("RGB"), dtype=np.uint8)
+    except InputError:
+        raise
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+        raise InputError(key, f"is not a decodable image ({len(data)} bytes): {exc}") from None
+    return rgb
+
+
+def frames_list(v: Any, n: int, max_pixels: int, key: str = "frames") -> list[np.ndarray]:
+    if not isinstance(v, (list, tuple)):
+        raise InputError(key, f"must be a list of {n} frames, got {type(v).__name__}")
+    if len(v) != n:
+        raise InputError(
+            key, f"must hold {n} frames (oldest first), got {len(v)}", 422, "invalid_value"
+        )
+    return [decode_image(f, max_pixels, f"{key}[{i}]") for i, f in enumerate(v)]

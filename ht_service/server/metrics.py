@@ -1,0 +1,81 @@
+"""Prometheus metrics, one registry per app (so several apps in one process do not clash)."""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+
+__all__ = ["Metrics"]
+
+# Latency buckets around the 66.7 ms control budget (seconds).
+_BUCKETS = (
+    0.001,
+    0.0025,
+    0.005,
+    0.0075,
+    0.01,
+    0.015,
+    0.02,
+    0.03,
+    0.04,
+    0.05,
+    0.0667,
+    0.1,
+    0.15,
+    0.25,
+    0.5,
+    1.0,
+    2.5,
+    5.0,
+    10.0,
+)
+
+
+class Metrics:
+    """Request, queue and compute histograms, sessions gauge, error counters."""
+
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry(auto_describe=True)
+        r = self.registry
+        self.request_seconds = Histogram(
+            "ht_request_seconds",
+            "Request handling time (HTTP request or WS act/tick, received to reply sent)",
+            ["endpoint"],
+            buckets=_BUCKETS,
+            registry=r,
+        )
+        self.queue_seconds = Histogram(
+            "ht_queue_seconds",
+            "Time an inference job waited for a worker",
+            ["kind"],
+            buckets=_BUCKETS,
+            registry=r,
+        )
+        self.compute_seconds = Histogram(
+            "ht_compute_seconds",
+            "Time an inference job ran in its worker",
+            ["kind"],
+            buckets=_BUCKETS,
+            registry=r,
+        )
+        self.sessions = Gauge("ht_sessions", "Open WebSocket streaming sessions", registry=r)
+        self.requests_total = Counter(
+            "ht_requests_total", "HTTP requests", ["endpoint", "status"], registry=r
+        )
+        self.errors_total = Counter("ht_errors_total", "Errors by kind", ["kind"], registry=r)
+        self.ws_messages_total = Counter(
+            "ht_ws_messages_total", "WebSocket messages received", ["type"], registry=r
+        )
+        self.frames_encoded_total = Counter(
+            "ht_frames_encoded_total", "Frames run through the vision encoder", registry=r
+        )
+        self.frames_cache_hits_total = Counter(
+            "ht_frames_cache_hits_total",
+            "Frame embeddings an observation found already cached",
+            registry=r,
+        )
+        self.queue_depth = Gauge(
+            "ht_queue_depth", "Inference jobs submitted and not yet finished", registry=r
+        )
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)

@@ -1,0 +1,296 @@
+"""Per-robot streaming state: a streaming audio frontend and a cache of frame embeddings.
+
+Thread model: messages are applied on the event loop (cheap: validation, appending); the heavy
+work (JPEG decode, vision encoder, spectrogram window, audio encoder, fusion head) runs in the
+inference pool. ``self._lock`` guards the frontend and the frame list between the two; each frame
+is decoded and encoded exactly once, by whichever job claims it first.
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ht_service.runtime import BundlePolicy, select_frame_indices
+from ht_service.server.inputs import InputError, decode_image
+
+__all__ = ["FrameEntry", "Hello", "StreamSession", "TickResult"]
+
+_session_ids = itertools.count(1)
+
+
+@dataclass
+class Hello:
+    channels: int
+    rate_hz: int
+    dtype: str
+    camera_rate_hz: float
+    mode: str
+    h: int
+    channel_mask: list[bool] | None
+    robot_id: str | None
+
+
+@dataclass(eq=False)
+class FrameEntry:
+    seq: int
+    t: float
+    raw: Any  # JPEG bytes or an RGB uint8 array, dropped once encoded
+    emb: np.ndarray | None = None
+    error: str | None = None
+    claimed: bool = False
+    done: threading.Event = field(default_factory=threading.Event)
+
+
+@dataclass
+class TickResult:
+    actions: np.ndarray
+    audio_end_sample: int | None
+    audio_end_time: float | None
+    audio_real_fraction: float
+    frame_times: list[float]
+    timings: dict[str, float]
+
+
+class StreamSession:
+    """One WebSocket session's model-side state (see docs/protocol.md §5)."""
+
+    def __init__(self, policy: BundlePolicy, hello: Hello, max_pixels: int) -> None:
+        self.id = f"s{next(_session_ids)}-{int(time.time() * 1000) % 100000:05d}"
+        self.policy = policy
+        self.hello = hello
+        self.max_pixels = max_pixels
+        self._lock = threading.Lock()
+        self.frames: list[FrameEntry] = []
+        self._first_frame: FrameEntry | None = None
+        self._seq = itertools.count()
+        offsets = policy.frame_offsets
+        self.retention_s = (max(abs(o) for o in offsets) + 8) / hello.camera_rate_hz
+        self.frontend: Any = None
+        if policy.uses_audio:
+            from ht_service.frontend import StreamingFrontend
+
+            self.frontend = StreamingFrontend(
+                policy.frontend_config,
+                hello.channels,
+                hello.rate_hz,
+                dtype=hello.dtype,
+                channel_mask=(
+                    None if hello.channel_mask is None else np.asarray(hello.channel_mask, bool)
+                ),
+            )
+        self.next_sample: int | None = None
+        self.audio_blocks = 0
+        self.audio_end_time: float | None = None  # capture time just past the newest sample
+        self.last_frame_time: float | None = None
+        self.frames_encoded = 0
+        self.frames_cached = 0
+        # tick mode
+        self.tick_t0: float | None = None
+        self.next_tick = 0
+
+    # -- messages (event loop) -------------------------------------------------------------
+
+    def push_audio(self, samples: np.ndarray, first_sample_index: int, capture_time: float) -> None:
+        n = int(samples.shape[0])
+        if n > self.hello.rate_hz:
+            raise InputError(
+                "samples", f"block of {n} samples exceeds 1 s at {self.hello.rate_hz} Hz"
+            )
+        if self.next_sample is not None and first_sample_index < self.next_sample:
+            raise InputError(
+                "first_sample_index",
+                f"{first_sample_index} goes backwards (expected >= {self.next_sample})",
+            )
+        if self.frontend is not None:
+            with self._lock:
+                self.frontend.push(
+                    samples, first_sample_index=first_sample_index, capture_time=capture_time
+                )
+        self.next_sample = first_sample_index + n
+        self.audio_blocks += 1
+        self.audio_end_time = capture_time + n / self.hello.rate_hz
+
+    def add_frame(self, raw: Any, capture_time: float) -> FrameEntry:
+        if self.last_frame_time is not None and capture_time < self.last_frame_time:
+            raise InputError(
+                "capture_time",
+                f"frame time {capture_time} goes backwards (last {self.last_frame_time})",
+            )
+        if isinstance(raw, np.ndarray):
+            decode_image(raw, self.max_pixels, "image")  # shape and size checks
+        else:
+            self._check_header(raw)
+        entry = FrameEntry(seq=next(self._seq), t=capture_time, raw=raw)
+        with self._lock:
+            self.frames.append(entry)
+            if self._first_frame is None:
+                self._first_frame = entry
+            cutoff = capture_time - self.retention_s
+            keep = [f for f in self.frames if f.t >= cutoff or f is self._first_frame]
+            self.frames = keep
+        self.last_frame_time = capture_time
+        return entry
+
+    def _check_header(self, raw: Any) -> None:
+        """Cheap check on the loop: a known image type of acceptable size (decode comes later)."""
+        import io
+
+        from PIL import Image, UnidentifiedImageError
+
+        if not isinstance(raw, (bytes, bytearray)):
+            raise InputError("jpeg", f"must be bytes, got {type(raw).__name__}")
+        try:
+            with Image.open(io.BytesIO(raw)) as im:
+                w, h = im.size
+        except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+            raise InputError("jpeg", f"is not a decodable image ({len(raw)} bytes): {exc}") from None
+        if w * h > self.max_pixels:
+            raise InputError("jpeg", f"{w}x{h} exceeds {self.max_pixels} pixels", 413)
+
+    def has_unencoded(self) -> bool:
+        with self._lock:
+            return any(not f.claimed for f in self.frames)
+
+    def ready_for(self) -> str | None:
+        """Why an observation cannot be computed yet (an error code), or None."""
+        if not self.frames:
+            return "no_frames"
+        if self.frontend is not None and self.audio_blocks == 0:
+            return "no_audio"
+        return None
+
+    def default_observation_time(self) -> float:
+        if self.audio_end_time is not None:
+            return self.audio_end_time
+        return float(self.last_frame_time or 0.0)
+
+    def due_tick(self) -> tuple[int, float] | None:
+        """Tick mode: the newest due tick (k, observation time), or None; advances the counter."""
+        if self.hello.mode != "tick" or self.ready_for() is not None:
+            return None
+        now = self.default_observation_time()
+        if self.tick_t0 is None:
+            self.tick_t0 = now
+        period = self.hello.h / self.policy.control_rate_hz
+        k_due = int(np.floor((now - self.tick_t0) / period + 1e-9))
+        if k_due < self.next_tick:
+            return None
+        self.next_tick = k_due + 1
+        return k_due, self.tick_t0 + k_due * period
+
+    # -- model work (worker threads) -------------------------------------------------------
+
+    def _claim(self, entries: list[FrameEntry]) -> list[FrameEntry]:
+        with self._lock:
+            mine = [f for f in entries if not f.claimed]
+            for f in mine:
+                f.claimed = True
+        return mine
+
+    def _encode(self, entries: list[FrameEntry]) -> None:
+        """Decode, preprocess and encode claimed frames as one batch."""
+        if not entries:
+            return
+        ok: list[FrameEntry] = []
+        images = []
+        for f in entries:
+            try:
+                rgb = decode_image(f.raw, self.max_pixels, "jpeg")
+                images.append(self.policy.preprocess_frames([rgb])[0])
+                ok.append(f)
+            except (InputError, ValueError) as exc:
+                f.error = str(exc)
+                f.raw = None
+                f.done.set()
+        if ok:
+            try:
+                embs = self.policy.embed_frames(np.stack(images))
+            except Exception as exc:
+                for f in ok:
+                    f.error = f"vision encoder failed: {exc}"
+                    f.raw = None
+                    f.done.set()
+                raise
+            for f, e in zip(ok, embs, strict=True):
+                f.emb = e
+                f.raw = None
+                f.done.set()
+        self.frames_encoded += len(ok)
+
+    def encode_pending(self) -> int:
+        """Background job: encode every frame not yet claimed. Returns how many it encoded."""
+        with self._lock:
+            todo = [f for f in self.frames if not f.claimed]
+        mine = self._claim(todo)
+        self._encode(mine)
+        return len(mine)
+
+    def compute(self, observation_time: float) -> TickResult:
+        """One chunk for ``observation_time``: encode only the frames not yet cached."""
+        t_start = time.perf_counter()
+        with self._lock:
+            frames = list(self.frames)
+        times = [f.t for f in frames]
+        idx = select_frame_indices(
+            times, observation_time, self.policy.frame_offsets, self.hello.camera_rate_hz
+        )
+        chosen = [frames[i] for i in idx]
+        unique = list({id(f): f for f in chosen}.values())
+        mine = self._claim(unique)
+        mine_ids = {id(f) for f in mine}
+        cached = sum(1 for f in chosen if id(f) not in mine_ids)
+        t0 = time.perf_counter()
+        self._encode(mine)
+        for f in unique:
+            f.done.wait()
+        t1 = time.perf_counter()
+        bad = [f for f in chosen if f.emb is None]
+        if bad:
+            raise InputError("jpeg", bad[0].error or "frame could not be encoded")
+        frame_emb = np.stack([f.emb for f in chosen])[None]  # type: ignore[misc]
+        audio_emb = None
+        end_sample = None
+        real_fraction = 1.0
+        t2 = t3 = t1
+        if self.frontend is not None:
+            with self._lock:
+                window = self.frontend.window()
+            t2 = time.perf_counter()
+            spec = np.asarray(window.spectrogram, dtype=np.float32)
+            audio_emb = self.policy.embed_audio(spec[None])
+            t3 = time.perf_counter()
+            end_sample = int(window.end_sample)
+            real_fraction = float(window.real_fraction)
+        actions = self.policy.head(frame_emb, audio_emb)[0]
+        t4 = time.perf_counter()
+        self.frames_cached += cached
+        timings = {
+            "decode_ms": 0.0,
+            "vision_ms": (t1 - t0) * 1e3,
+            "frontend_ms": (t2 - t1) * 1e3,
+            "audio_ms": (t3 - t2) * 1e3,
+            "head_ms": (t4 - t3) * 1e3,
+            "select_ms": (t0 - t_start) * 1e3,
+            "frames_encoded": float(len(mine)),
+            "frames_cached": float(cached),
+        }
+        audio_end_time = self.audio_end_time
+        if end_sample is not None and self.next_sample is not None:
+            # the window ends at end_sample; map it to capture time from the newest block
+            audio_end_time = (self.audio_end_time or 0.0) - (
+                self.next_sample - end_sample
+            ) / self.hello.rate_hz
+        return TickResult(
+            actions=actions,
+            audio_end_sample=end_sample,
+            audio_end_time=audio_end_time,
+            audio_real_fraction=real_fraction,
+            frame_times=[f.t for f in chosen],
+            timings=timings,
+        )

@@ -1,0 +1,156 @@
+"""Server settings, all from environment variables (documented in docs/serving.md)."""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+import sys
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+__all__ = ["Settings", "bind_is_loopback", "detect_bind_host"]
+
+_TRUE = {"1", "true", "yes", "on"}
+_FALSE = {"0", "false", "no", "off", ""}
+
+
+def _bool(name: str, raw: str) -> bool:
+    v = raw.strip().lower()
+    if v in _TRUE:
+        return True
+    if v in _FALSE:
+        return False
+    raise ValueError(f"{name} must be 0/1 (or true/false), got {raw!r}")
+
+
+def _int(name: str, raw: str, lo: int, hi: int) -> int:
+    try:
+        v = int(raw.strip())
+    except ValueError:
+        raise ValueError(f"{name} must be an integer, got {raw!r}") from None
+    if not lo <= v <= hi:
+        raise ValueError(f"{name} must be in {lo}..{hi}, got {v}")
+    return v
+
+
+def _float(name: str, raw: str, lo: float, hi: float) -> float:
+    try:
+        v = float(raw.strip())
+    except ValueError:
+        raise ValueError(f"{name} must be a number, got {raw!r}") from None
+    if not lo <= v <= hi:
+        raise ValueError(f"{name} must be in {lo}..{hi}, got {v}")
+    return v
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Everything configurable about the server. ``Settings.from_env()`` reads ``HT_*``."""
+
+    bundle: Path | None = None  # HT_BUNDLE; None = the committed default bundle
+    token: str | None = None  # HT_TOKEN (or HT_TOKEN_FILE)
+    host: str | None = None  # HT_HOST: the bind address (python -m ht_service.server uses it)
+    port: int = 8000  # HT_PORT
+    allow_remote: bool = False  # HT_ALLOW_REMOTE: allow a non-loopback bind without a token
+    max_message_bytes: int = 4 * 1024 * 1024  # HT_MAX_MESSAGE_BYTES (WS messages, /v1/act)
+    max_upload_bytes: int = 256 * 1024 * 1024  # HT_MAX_UPLOAD_BYTES (scoring uploads)
+    max_frame_pixels: int = 4096 * 4096  # HT_MAX_FRAME_PIXELS
+    max_sessions: int = 16  # HT_MAX_SESSIONS
+    max_queue: int = 64  # HT_MAX_QUEUE: inference jobs waiting for a worker
+    infer_workers: int = 1  # HT_INFER_WORKERS: inference thread pool size
+    ort_threads: int | None = None  # HT_ORT_THREADS: ONNX Runtime intra-op threads per graph
+    hello_timeout_s: float = 10.0  # HT_HELLO_TIMEOUT_S
+    session_idle_s: float = 60.0  # HT_SESSION_IDLE_S
+    data_root: Path | None = None  # HT_DATA_ROOT: where scoring requests may name episodes
+    max_jobs: int = 32  # HT_MAX_JOBS: finished scoring jobs kept in memory
+    score_batch: int = 16  # HT_SCORE_BATCH: steps per batched forward in scoring
+    debug_infer_delay_s: float = 0.0  # HT_DEBUG_INFER_DELAY_S: testing only, slows inference
+    verify_bundle: bool = True  # HT_VERIFY_BUNDLE: re-check hashes at load
+    extra: Mapping[str, str] = field(default_factory=dict)
+
+    @classmethod
+    def from_env(cls, env: Mapping[str, str] | None = None) -> Settings:
+        """Read ``HT_*`` variables; raises ValueError naming the bad variable."""
+        e = os.environ if env is None else env
+        kw: dict[str, object] = {}
+        if e.get("HT_BUNDLE"):
+            kw["bundle"] = Path(e["HT_BUNDLE"]).expanduser()
+        token = e.get("HT_TOKEN") or None
+        if not token and e.get("HT_TOKEN_FILE"):
+            token = Path(e["HT_TOKEN_FILE"]).read_text(encoding="utf-8").strip() or None
+        if token is not None and len(token) < 8:
+            raise ValueError("HT_TOKEN must be at least 8 characters")
+        kw["token"] = token
+        if e.get("HT_HOST"):
+            kw["host"] = e["HT_HOST"].strip()
+        if e.get("HT_PORT"):
+            kw["port"] = _int("HT_PORT", e["HT_PORT"], 0, 65535)
+        if "HT_ALLOW_REMOTE" in e:
+            kw["allow_remote"] = _bool("HT_ALLOW_REMOTE", e["HT_ALLOW_REMOTE"])
+        ints = {
+            "max_message_bytes": ("HT_MAX_MESSAGE_BYTES", 1024, 1 << 31),
+            "max_upload_bytes": ("HT_MAX_UPLOAD_BYTES", 1024, 1 << 40),
+            "max_frame_pixels": ("HT_MAX_FRAME_PIXELS", 64, 1 << 28),
+            "max_sessions": ("HT_MAX_SESSIONS", 1, 4096),
+            "max_queue": ("HT_MAX_QUEUE", 1, 1 << 20),
+            "infer_workers": ("HT_INFER_WORKERS", 1, 256),
+            "ort_threads": ("HT_ORT_THREADS", 1, 256),
+            "max_jobs": ("HT_MAX_JOBS", 1, 1 << 16),
+            "score_batch": ("HT_SCORE_BATCH", 1, 4096),
+        }
+        for attr, (name, lo, hi) in ints.items():
+            if e.get(name):
+                kw[attr] = _int(name, e[name], lo, hi)
+        floats = {
+            "hello_timeout_s": ("HT_HELLO_TIMEOUT_S", 0.01, 3600.0),
+            "session_idle_s": ("HT_SESSION_IDLE_S", 0.01, 86400.0),
+            "debug_infer_delay_s": ("HT_DEBUG_INFER_DELAY_S", 0.0, 60.0),
+        }
+        for attr, (name, lo, hi) in floats.items():
+            if e.get(name):
+                kw[attr] = _float(name, e[name], lo, hi)
+        if e.get("HT_DATA_ROOT"):
+            kw["data_root"] = Path(e["HT_DATA_ROOT"]).expanduser()
+        if "HT_VERIFY_BUNDLE" in e:
+            kw["verify_bundle"] = _bool("HT_VERIFY_BUNDLE", e["HT_VERIFY_BUNDLE"])
+        return cls(**kw)  # type: ignore[arg-type]
+
+    def public(self) -> dict[str, object]:
+        """The settings without secrets (for logs and /v1/model)."""
+        out: dict[str, object] = {}
+        for f in fields(self):
+            if f.name in ("token", "extra"):
+                continue
+            v = getattr(self, f.name)
+            out[f.name] = str(v) if isinstance(v, Path) else v
+        out["token_configured"] = self.token is not None
+        return out
+
+
+def bind_is_loopback(host: str | None) -> bool:
+    """True for loopback addresses and names (127.0.0.0/8, ::1, localhost); None counts as
+    loopback (uvicorn's default bind is 127.0.0.1)."""
+    if host is None:
+        return True
+    h = host.strip().strip("[]")
+    if h.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(h).is_loopback
+    except ValueError:
+        return False  # a host name or a wildcard we cannot prove to be loopback
+
+
+def detect_bind_host(settings: Settings, argv: list[str] | None = None) -> str | None:
+    """The address the server is bound to, as far as the process can tell: HT_HOST, else
+    uvicorn's ``--host`` (command line or UVICORN_HOST), else None (uvicorn's default loopback)."""
+    if settings.host:
+        return settings.host
+    args = sys.argv if argv is None else argv
+    for i, a in enumerate(args):
+        if a == "--host" and i + 1 < len(args):
+            return args[i + 1]
+        if a.startswith("--host="):
+            return a.split("=", 1)[1]
+    return os.environ.get("UVICORN_HOST") or None

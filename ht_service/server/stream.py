@@ -1,0 +1,433 @@
+"""WebSocket ``/v1/stream``: one streaming session per connection (docs/protocol.md §5)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from starlette.websockets import WebSocket, WebSocketState
+
+from ht_service import wire
+from ht_service.server.inputs import (
+    InputError,
+    audio_from_pcm,
+    check_audio_array,
+    check_channel_mask,
+    check_dtype,
+    check_request_id,
+    opt_float,
+    req_float,
+    req_int,
+)
+from ht_service.server.pool import PoolBusy
+from ht_service.server.session import Hello, StreamSession
+
+if TYPE_CHECKING:
+    from ht_service.server.app import ServiceState
+
+log = logging.getLogger("ht_service.server")
+
+PROTOCOL_VERSION = 1
+
+
+class SessionClose(Exception):
+    """Close the session with a WebSocket close code and a reason naming the problem."""
+
+    def __init__(self, code: int, reason: str) -> None:
+        super().__init__(reason)
+        self.code = code
+        self.reason = reason
+
+
+class _Disconnected(Exception):
+    pass
+
+
+def _reason(text: str) -> str:
+    """Close reasons are limited to 123 bytes of UTF-8."""
+    b = text.encode("utf-8")
+    if len(b) <= 123:
+        return text
+    return b[:120].decode("utf-8", errors="ignore") + "..."
+
+
+def _input_close(exc: InputError) -> SessionClose:
+    return SessionClose(4422 if exc.status == 422 else 4400, str(exc))
+
+
+@dataclass
+class _Req:
+    kind: str  # "act" | "tick"
+    request_id: Any
+    observation_time: float
+    tick: int | None
+    received: float
+
+
+def parse_hello(msg: dict[str, Any], policy_default_h: int, horizon: int) -> Hello:
+    """Validate a ``hello`` message (raises InputError; 422 = values out of range)."""
+    proto = msg.get("protocol")
+    if proto != PROTOCOL_VERSION:
+        raise InputError(
+            "protocol", f"version {proto!r} is not supported (server speaks 1)", 422
+        )
+    channels = req_int(msg, "audio_channels", 1, 16)
+    rate = req_int(msg, "audio_rate_hz", 8000, 192000)
+    dtype = check_dtype(msg.get("audio_dtype"))
+    camera = req_float(msg, "camera_rate_hz", 1e-3, 240.0)
+    mask = check_channel_mask(msg.get("channel_mask"), channels)
+    mode = msg.get("mode", "request")
+    if mode not in ("request", "tick"):
+        raise InputError("mode", f"must be 'request' or 'tick', got {mode!r}", 422)
+    h = msg.get("h", policy_default_h)
+    if not isinstance(h, int) or isinstance(h, bool) or not 1 <= h <= horizon:
+        raise InputError("h", f"must be an int in 1..{horizon} (the horizon), got {h!r}", 422)
+    robot_id = msg.get("robot_id")
+    if robot_id is not None and (not isinstance(robot_id, str) or len(robot_id) > 128):
+        raise InputError("robot_id", "must be a string of at most 128 characters")
+    return Hello(channels, rate, dtype, camera, mode, h, mask, robot_id)
+
+
+class StreamHandler:
+    def __init__(self, ws: WebSocket, state: ServiceState) -> None:
+        self.ws = ws
+        self.state = state
+        self.settings = state.settings
+        self.metrics = state.metrics
+        self.session: StreamSession | None = None
+        self._send_lock = asyncio.Lock()
+        self._fatal: asyncio.Future[SessionClose] | None = None
+        self._running: asyncio.Task[None] | None = None
+        self._pending: _Req | None = None
+        self._encoding: asyncio.Task[None] | None = None
+        self._skipped_ticks = 0
+        self._counted = False
+
+    # -- entry point ---------------------------------------------------------------------
+
+    async def run(self) -> None:
+        await self.ws.accept()
+        self._fatal = asyncio.get_running_loop().create_future()
+        try:
+            await self._serve()
+        except SessionClose as c:
+            await self._close(c.code, c.reason)
+        except _Disconnected:
+            pass
+        except Exception:
+            log.exception("stream session failed")
+            self.metrics.errors_total.labels(kind="ws_internal").inc()
+            await self._close(1011, "internal server error; see the server log")
+        finally:
+            for task in (self._running, self._encoding):
+                if task is not None and not task.done():
+                    task.cancel()
+            if self._counted:
+                self.state.sessions -= 1
+                self.metrics.sessions.dec()
+
+    async def _close(self, code: int, reason: str) -> None:
+        if code not in (1000, 1001):
+            self.metrics.errors_total.labels(kind=f"ws_close_{code}").inc()
+            log.info("closing stream session (%d): %s", code, reason)
+        if self.ws.application_state == WebSocketState.CONNECTED:
+            with contextlib.suppress(Exception):
+                async with self._send_lock:
+                    await self.ws.close(code, _reason(reason))
+
+    def _fail(self, close: SessionClose) -> None:
+        if self._fatal is not None and not self._fatal.done():
+            self._fatal.set_result(close)
+
+    # -- receiving -----------------------------------------------------------------------
+
+    async def _receive(self, timeout: float, timeout_reason: str) -> dict[str, Any]:
+        assert self._fatal is not None
+        recv = asyncio.ensure_future(self.ws.receive())
+        done, _ = await asyncio.wait(
+            {recv, self._fatal}, timeout=timeout, return_when=asyncio.FIRST_COMPLETED
+        )
+        if self._fatal in done:
+            recv.cancel()
+            raise self._fatal.result()
+        if recv not in done:
+            recv.cancel()
+            raise SessionClose(4408, timeout_reason)
+        message = recv.result()
+        if message["type"] == "websocket.disconnect":
+            raise _Disconnected()
+        data = message.get("bytes")
+        if data is None:
+            raise SessionClose(1003, "text frames are not part of the protocol; send binary msgpack")
+        limit = self.settings.max_message_bytes
+        if len(data) > limit:
+            raise SessionClose(1009, f"message of {len(data)} bytes exceeds the limit of {limit}")
+        try:
+            obj = wire.unpack(data, max_bytes=limit)
+        except wire.WireError as exc:
+            raise SessionClose(4400, f"bad message: {exc}") from None
+        if not isinstance(obj, dict) or not isinstance(obj.get("type"), str):
+            raise SessionClose(4400, "bad message: expected a map with a string 'type'")
+        self.metrics.ws_messages_total.labels(type=obj["type"][:16]).inc()
+        return obj
+
+    async def _send(self, obj: dict[str, Any]) -> None:
+        data = wire.pack(obj)
+        async with self._send_lock:
+            if self.ws.application_state == WebSocketState.CONNECTED:
+                await self.ws.send_bytes(data)
+
+    # -- the session ---------------------------------------------------------------------
+
+    async def _serve(self) -> None:
+        state = self.state
+        auth = state.ws_auth(self.ws)
+        if auth == "bad":
+            raise SessionClose(4401, "unauthorized: bad bearer token")
+        if auth == "remote":
+            raise SessionClose(4401, "unauthorized: remote connections need a server token")
+        policy = state.policy
+        if policy is None or not state.ready:
+            raise SessionClose(1013, f"server not ready: {state.not_ready_reason}")
+        if state.sessions >= self.settings.max_sessions:
+            raise SessionClose(
+                1013, f"too many sessions ({self.settings.max_sessions}); try again later"
+            )
+        state.sessions += 1
+        self.metrics.sessions.inc()
+        self._counted = True
+
+        msg = await self._receive(self.settings.hello_timeout_s, "no hello message in time")
+        if msg["type"] != "hello":
+            raise SessionClose(4409, f"the first message must be 'hello', got {msg['type']!r}")
+        if auth == "need_hello":
+            token = msg.get("token")
+            if not isinstance(token, str) or not state.token_ok(token):
+                raise SessionClose(4401, "unauthorized: missing or bad token in hello")
+        try:
+            hello = parse_hello(msg, policy.default_h, policy.horizon)
+        except InputError as exc:
+            raise _input_close(exc) from None
+        self.session = StreamSession(policy, hello, self.settings.max_frame_pixels)
+        log.info(
+            "session %s opened (robot %s, %d ch %d Hz %s, camera %.1f Hz, mode %s)",
+            self.session.id,
+            hello.robot_id,
+            hello.channels,
+            hello.rate_hz,
+            hello.dtype,
+            hello.camera_rate_hz,
+            hello.mode,
+        )
+        await self._send(
+            {
+                "type": "welcome",
+                "protocol": PROTOCOL_VERSION,
+                "session_id": self.session.id,
+                "bundle_id": policy.bundle_id,
+                "default_bundle": state.default_bundle,
+                "variant": policy.variant,
+                "horizon": policy.horizon,
+                "h": hello.h,
+                "control_rate_hz": policy.control_rate_hz,
+                "frame_offsets": policy.frame_offsets,
+                "audio_window_s": state.audio_window_s,
+                "uses_audio": policy.uses_audio,
+                "limits": {
+                    "max_message_bytes": self.settings.max_message_bytes,
+                    "max_frame_pixels": self.settings.max_frame_pixels,
+                    "max_audio_block_samples": hello.rate_hz,
+                },
+                "server_time": time.time(),
+            }
+        )
+        while True:
+            msg = await self._receive(self.settings.session_idle_s, "session idle for too long")
+            kind = msg["type"]
+            received = time.perf_counter()
+            try:
+                if kind == "audio":
+                    self._on_audio(msg, received)
+                elif kind == "frame":
+                    self._on_frame(msg)
+                elif kind == "act":
+                    rid = check_request_id(msg.get("request_id"))
+                    t_obs = opt_float(msg, "observation_time")
+                    if t_obs is None:
+                        t_obs = self.session.default_observation_time()
+                    await self._request(_Req("act", rid, t_obs, None, received))
+                elif kind == "ping":
+                    await self._send(
+                        {"type": "pong", "t": msg.get("t"), "server_time": time.time()}
+                    )
+                elif kind == "bye":
+                    if self._running is not None:
+                        with contextlib.suppress(Exception):
+                            await asyncio.wait_for(asyncio.shield(self._running), 5.0)
+                    raise SessionClose(1000, "bye")
+                elif kind == "hello":
+                    raise SessionClose(4409, "a second 'hello' in one session")
+                else:
+                    raise SessionClose(4400, f"unknown message type {kind!r}")
+            except InputError as exc:
+                raise _input_close(exc) from None
+
+    def _on_audio(self, msg: dict[str, Any], received: float) -> None:
+        assert self.session is not None
+        hello = self.session.hello
+        first = req_int(msg, "first_sample_index", 0, 2**62)
+        capture_time = req_float(msg, "capture_time")
+        has_pcm, has_arr = "pcm" in msg, "samples" in msg
+        if has_pcm == has_arr:
+            raise InputError("audio", "give exactly one of 'pcm' and 'samples'")
+        if has_pcm:
+            samples = audio_from_pcm(msg["pcm"], hello.channels, hello.dtype)
+        else:
+            samples = check_audio_array(msg["samples"], hello.channels, hello.dtype, "samples")
+        if samples.shape[0] == 0:
+            return
+        self.session.push_audio(samples, first, capture_time)
+        due = self.session.due_tick()
+        if due is not None:
+            k, t = due
+            # a tick is started from the receive loop; _request never blocks on inference
+            task = asyncio.ensure_future(self._request(_Req("tick", None, t, k, received)))
+            task.add_done_callback(_log_task_error)
+
+    def _on_frame(self, msg: dict[str, Any]) -> None:
+        assert self.session is not None
+        capture_time = req_float(msg, "capture_time")
+        has_jpeg, has_img = "jpeg" in msg, "image" in msg
+        if has_jpeg == has_img:
+            raise InputError("frame", "give exactly one of 'jpeg' and 'image'")
+        raw = msg["jpeg"] if has_jpeg else msg["image"]
+        self.session.add_frame(raw, capture_time)
+        if self._encoding is None or self._encoding.done():
+            self._encoding = asyncio.ensure_future(self._encode_frames())
+
+    async def _encode_frames(self) -> None:
+        """Encode new frames in the background so a chunk request finds them cached."""
+        assert self.session is not None
+        while self.session.has_unencoded():
+            try:
+                res = await self.state.pool.run("frames", self.session.encode_pending)
+            except PoolBusy:
+                return  # the chunk computation will encode what it needs
+            except Exception:
+                log.exception("background frame encoding failed")
+                return
+            self.metrics.frames_encoded_total.inc(res.value)
+            bad = [f for f in self.session.frames if f.error]
+            if bad:
+                self._fail(SessionClose(4400, f"bad frame: {bad[0].error}"))
+                return
+
+    async def _request(self, req: _Req) -> None:
+        assert self.session is not None
+        why = self.session.ready_for()
+        if why is not None:
+            if req.kind == "act":
+                await self._send(
+                    {
+                        "type": "error",
+                        "code": why,
+                        "message": "no frame received yet"
+                        if why == "no_frames"
+                        else "no audio received yet",
+                        "request_id": req.request_id,
+                    }
+                )
+            return
+        if self._running is not None and not self._running.done():
+            old = self._pending
+            self._pending = req
+            if old is not None:
+                if old.kind == "act":
+                    await self._send(
+                        {
+                            "type": "error",
+                            "code": "superseded",
+                            "message": "a newer act request replaced this one before it started",
+                            "request_id": old.request_id,
+                        }
+                    )
+                else:
+                    self._skipped_ticks += 1
+            return
+        self._running = asyncio.ensure_future(self._compute_loop(req))
+
+    async def _compute_loop(self, req: _Req | None) -> None:
+        assert self.session is not None
+        while req is not None:
+            started = time.perf_counter()
+            try:
+                res = await self.state.pool.run(req.kind, self.session.compute, req.observation_time)
+            except PoolBusy as exc:
+                await self._send(
+                    {"type": "error", "code": "busy", "message": str(exc), "request_id": req.request_id}
+                )
+            except InputError as exc:
+                self._fail(SessionClose(4400, str(exc)))
+                return
+            except Exception as exc:
+                log.exception("inference failed in session %s", self.session.id)
+                self.metrics.errors_total.labels(kind="inference").inc()
+                await self._send(
+                    {
+                        "type": "error",
+                        "code": "inference_failed",
+                        "message": f"inference failed ({type(exc).__name__}); see the server log",
+                        "request_id": req.request_id,
+                    }
+                )
+            else:
+                await self._send_chunk(req, res, started)
+            req, self._pending = self._pending, None
+
+    async def _send_chunk(self, req: _Req, res: Any, started: float) -> None:
+        assert self.session is not None
+        out = res.value
+        p = self.session.policy
+        timings = dict(out.timings)
+        timings["wait_ms"] = (started - req.received) * 1e3
+        timings["queue_ms"] = res.queue_s * 1e3
+        timings["compute_ms"] = res.compute_s * 1e3
+        self.metrics.frames_cache_hits_total.inc(int(timings.get("frames_cached", 0)))
+        self.metrics.frames_encoded_total.inc(int(timings.get("frames_encoded", 0)))
+        skipped, self._skipped_ticks = self._skipped_ticks, 0
+        msg = {
+            "type": "chunk",
+            "request_id": req.request_id,
+            "tick": req.tick,
+            "observation_time": req.observation_time,
+            "actions": np.asarray(out.actions, dtype=np.float32),
+            "horizon": p.horizon,
+            "h": self.session.hello.h,
+            "control_dt_s": 1.0 / p.control_rate_hz,
+            "audio_end_sample": out.audio_end_sample,
+            "audio_end_time": out.audio_end_time,
+            "audio_real_fraction": out.audio_real_fraction,
+            "frame_times": out.frame_times,
+            "skipped_ticks": skipped,
+            "timings": timings,
+        }
+        timings["total_ms"] = (time.perf_counter() - req.received) * 1e3
+        msg["server_time"] = time.time()
+        await self._send(msg)
+        self.metrics.request_seconds.labels(endpoint=f"ws_{req.kind}").observe(
+            time.perf_counter() - req.received
+        )
+
+
+def _log_task_error(task: asyncio.Future[Any]) -> None:
+    if task.cancelled():
+        return
+    exc = task.exception()
+    if exc is not None and not isinstance(exc, (SessionClose, _Disconnected)):
+        log.error("stream task failed: %r", exc)
+

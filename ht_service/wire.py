@@ -1,0 +1,151 @@
+"""The binary wire format: msgpack with numpy arrays as ``{"__nd__": [dtype, shape, bytes]}``.
+
+No pickle anywhere: only plain msgpack types plus arrays of an allow-listed dtype, so decoding
+an untrusted message can never run code. Sizes are checked before parsing and msgpack's own
+container limits are set, so a small message cannot expand into a huge allocation.
+See docs/protocol.md §1.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import msgpack
+import numpy as np
+
+ND_KEY = "__nd__"
+MAX_NDIM = 8
+DEFAULT_MAX_BYTES = 4 * 1024 * 1024
+
+#: numpy dtype names allowed on the wire (always little-endian on the wire).
+ALLOWED_DTYPES: frozenset[str] = frozenset(
+    {
+        "bool",
+        "uint8",
+        "int8",
+        "uint16",
+        "int16",
+        "uint32",
+        "int32",
+        "int64",
+        "float16",
+        "float32",
+        "float64",
+    }
+)
+
+
+class WireError(ValueError):
+    """A message that is not valid on the wire (malformed, disallowed dtype, too large)."""
+
+
+class MessageTooLarge(WireError):
+    """The encoded message is larger than the allowed maximum."""
+
+
+def _encode_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return _encode_array(obj)
+    if isinstance(obj, np.generic):
+        if isinstance(obj, np.bool_):
+            return bool(obj)
+        if isinstance(obj, np.integer):
+            return int(obj)
+        if isinstance(obj, np.floating):
+            return float(obj)
+        raise WireError(f"cannot encode numpy scalar of dtype {obj.dtype}")
+    if isinstance(obj, (bytearray, memoryview)):
+        return bytes(obj)
+    raise WireError(f"cannot encode object of type {type(obj).__name__} on the wire")
+
+
+def _encode_array(arr: np.ndarray) -> dict[str, Any]:
+    name = arr.dtype.name
+    if name not in ALLOWED_DTYPES:
+        raise WireError(f"array dtype {arr.dtype} is not allowed on the wire")
+    if arr.ndim > MAX_NDIM:
+        raise WireError(f"array has {arr.ndim} dimensions, at most {MAX_NDIM} allowed")
+    little = arr.astype(arr.dtype.newbyteorder("<"), copy=False)
+    data = np.ascontiguousarray(little).tobytes()
+    return {ND_KEY: [name, list(arr.shape), data]}
+
+
+def pack(obj: Any) -> bytes:
+    """Encode ``obj`` (maps, lists, str, bytes, numbers, numpy arrays) as msgpack bytes."""
+    try:
+        return msgpack.packb(obj, default=_encode_default, use_bin_type=True, strict_types=False)
+    except WireError:
+        raise
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise WireError(f"cannot encode message: {exc}") from exc
+
+
+def _decode_array(value: Any) -> np.ndarray:
+    if not isinstance(value, list) or len(value) != 3:
+        raise WireError(f"{ND_KEY} must be [dtype, shape, data], got {type(value).__name__}")
+    dtype_name, shape, data = value
+    if not isinstance(dtype_name, str) or dtype_name not in ALLOWED_DTYPES:
+        raise WireError(f"array dtype {dtype_name!r} is not allowed on the wire")
+    if not isinstance(shape, list) or len(shape) > MAX_NDIM:
+        raise WireError(f"array shape must be a list of at most {MAX_NDIM} ints, got {shape!r}")
+    if not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape):
+        raise WireError(f"array shape must hold non-negative ints, got {shape!r}")
+    if not isinstance(data, bytes):
+        raise WireError(f"array data must be bytes, got {type(data).__name__}")
+    dtype = np.dtype(dtype_name).newbyteorder("<")
+    expected = math.prod(shape) * dtype.itemsize
+    if expected != len(data):
+        raise WireError(
+            f"array data has {len(data)} bytes, shape {shape} of {dtype_name} needs {expected}"
+        )
+    arr = np.frombuffer(data, dtype=dtype).reshape(shape)
+    return arr.astype(arr.dtype.newbyteorder("="), copy=False)
+
+
+def _object_hook(obj: dict[Any, Any]) -> Any:
+    if ND_KEY in obj:
+        if len(obj) != 1:
+            raise WireError(f"a map with {ND_KEY!r} must have no other key")
+        return _decode_array(obj[ND_KEY])
+    return obj
+
+
+def unpack(data: bytes | bytearray | memoryview, max_bytes: int = DEFAULT_MAX_BYTES) -> Any:
+    """Decode one msgpack message, refusing anything larger than ``max_bytes``.
+
+    Arrays come back read-only (they are views of the message bytes); copy before writing.
+
+    Raises :class:`MessageTooLarge` or :class:`WireError` (both ValueError) naming the problem.
+    """
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise WireError(f"message must be bytes, got {type(data).__name__}")
+    n = len(data)
+    if n > max_bytes:
+        raise MessageTooLarge(f"message is {n} bytes, the limit is {max_bytes}")
+    if n == 0:
+        raise WireError("empty message")
+    try:
+        return msgpack.unpackb(
+            bytes(data),
+            raw=False,
+            strict_map_key=True,
+            object_hook=_object_hook,
+            ext_hook=_refuse_ext,
+            max_bin_len=max_bytes,
+            max_str_len=min(max_bytes, 1 << 20),
+            max_array_len=min(max_bytes, 1 << 20),
+            max_map_len=min(max_bytes, 1 << 16),
+            max_ext_len=0,
+        )
+    except WireError:
+        raise
+    except msgpack.ExtraData as exc:
+        raise WireError("message has trailing bytes after one msgpack value") from exc
+    except (ValueError, TypeError, msgpack.UnpackException, RecursionError) as exc:
+        detail = str(exc) or type(exc).__name__
+        raise WireError(f"not valid msgpack: {detail}") from exc
+
+
+def _refuse_ext(code: int, data: bytes) -> Any:
+    raise WireError(f"msgpack extension types are not allowed (got type {code})")

@@ -1,0 +1,204 @@
+//! Decoding of interleaved capture blocks and the channel mean.
+
+use crate::error::{DspError, Result};
+
+/// A borrowed interleaved capture block, (frames, channels) in row-major order.
+#[derive(Debug, Clone, Copy)]
+pub enum Samples<'a> {
+    I16(&'a [i16]),
+    U16(&'a [u16]),
+    I32(&'a [i32]),
+    F32(&'a [f32]),
+}
+
+impl Samples<'_> {
+    /// Number of scalar values (frames x channels).
+    pub fn len(&self) -> usize {
+        match self {
+            Samples::I16(s) => s.len(),
+            Samples::U16(s) => s.len(),
+            Samples::I32(s) => s.len(),
+            Samples::F32(s) => s.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The numpy name of the dtype, for messages.
+    pub fn dtype_name(&self) -> &'static str {
+        match self {
+            Samples::I16(_) => "int16",
+            Samples::U16(_) => "uint16",
+            Samples::I32(_) => "int32",
+            Samples::F32(_) => "float32",
+        }
+    }
+}
+
+/// How raw values become floats: int16 / 32768, int32 / 2^31, float32 as is, and uint16 from an
+/// ADC as (x - bias) / scale.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Decoding {
+    pub adc_bias: f32,
+    pub adc_scale: f32,
+}
+
+impl Default for Decoding {
+    fn default() -> Self {
+        Decoding {
+            adc_bias: 2061.0,
+            adc_scale: 2400.0,
+        }
+    }
+}
+
+/// Channel selection: which channels enter the mean (a dead microphone can be left out).
+pub fn validate_mask(channels: usize, mask: Option<&[bool]>) -> Result<Vec<usize>> {
+    if channels == 0 {
+        return Err(DspError::value("channels=0: need at least one channel"));
+    }
+    match mask {
+        None => Ok((0..channels).collect()),
+        Some(m) => {
+            if m.len() != channels {
+                return Err(DspError::value(format!(
+                    "channel_mask has {} entries, expected one per channel ({channels})",
+                    m.len()
+                )));
+            }
+            let used: Vec<usize> = (0..channels).filter(|&c| m[c]).collect();
+            if used.is_empty() {
+                return Err(DspError::value(
+                    "channel_mask leaves out every channel: at least one must be used",
+                ));
+            }
+            Ok(used)
+        }
+    }
+}
+
+fn mean_into<T: Copy>(
+    data: &[T],
+    channels: usize,
+    used: &[usize],
+    out: &mut Vec<f32>,
+    conv: impl Fn(T) -> f32,
+) {
+    let frames = data.len() / channels;
+    let inv = 1.0 / used.len() as f32;
+    out.reserve(frames);
+    if used.len() == channels {
+        for row in data.chunks_exact(channels) {
+            let mut acc = 0.0f32;
+            for &v in row {
+                acc += conv(v);
+            }
+            out.push(acc * inv);
+        }
+    } else {
+        for row in data.chunks_exact(channels) {
+            let mut acc = 0.0f32;
+            for &c in used {
+                acc += conv(row[c]);
+            }
+            out.push(acc * inv);
+        }
+    }
+}
+
+/// Decodes an interleaved block and appends the mean of the used channels to `out`.
+/// Fails (leaving `out` as it was) on a length that is not a multiple of `channels`, on an empty
+/// block and on NaN or Inf samples.
+pub fn downmix(
+    samples: Samples<'_>,
+    channels: usize,
+    used: &[usize],
+    decoding: Decoding,
+    out: &mut Vec<f32>,
+) -> Result<()> {
+    if channels == 0 || used.is_empty() {
+        return Err(DspError::value("channels=0: need at least one channel"));
+    }
+    if samples.is_empty() {
+        return Err(DspError::value("block is empty: it must hold at least one frame"));
+    }
+    if samples.len() % channels != 0 {
+        return Err(DspError::value(format!(
+            "block holds {} values, not a whole number of {channels}-channel frames",
+            samples.len()
+        )));
+    }
+    let start = out.len();
+    match samples {
+        Samples::I16(d) => mean_into(d, channels, used, out, |v| v as f32 * (1.0 / 32768.0)),
+        Samples::I32(d) => mean_into(d, channels, used, out, |v| v as f32 * (1.0 / 2147483648.0)),
+        Samples::U16(d) => {
+            let bias = decoding.adc_bias;
+            let inv = 1.0 / decoding.adc_scale;
+            mean_into(d, channels, used, out, |v| (v as f32 - bias) * inv)
+        }
+        Samples::F32(d) => {
+            if let Some(pos) = d.iter().position(|v| !v.is_finite()) {
+                return Err(DspError::value(format!(
+                    "block holds a non-finite sample ({}) at frame {}, channel {}",
+                    d[pos],
+                    pos / channels,
+                    pos % channels
+                )));
+            }
+            mean_into(d, channels, used, out, |v| v)
+        }
+    }
+    if let Some(pos) = out[start..].iter().position(|v| !v.is_finite()) {
+        let bad = out[start + pos];
+        out.truncate(start);
+        return Err(DspError::value(format!(
+            "block decodes to a non-finite value ({bad}) at frame {pos}: check adc_scale"
+        )));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn int16_mean_and_mask() {
+        let data: Vec<i16> = vec![16384, -16384, 0, 32767, 8192, 8192, 8192, 8192];
+        let used = validate_mask(4, None).unwrap();
+        let mut out = Vec::new();
+        downmix(Samples::I16(&data), 4, &used, Decoding::default(), &mut out).unwrap();
+        assert_eq!(out.len(), 2);
+        assert!((out[0] - (32767.0 / 32768.0) / 4.0).abs() < 1e-7);
+        assert!((out[1] - 0.25).abs() < 1e-7);
+        let used = validate_mask(4, Some(&[true, true, true, false])).unwrap();
+        out.clear();
+        downmix(Samples::I16(&data), 4, &used, Decoding::default(), &mut out).unwrap();
+        assert!((out[0] - 0.0).abs() < 1e-7);
+    }
+
+    #[test]
+    fn uint16_bias_scale() {
+        let data: Vec<u16> = vec![2061, 4461];
+        let used = validate_mask(1, None).unwrap();
+        let mut out = Vec::new();
+        downmix(Samples::U16(&data), 1, &used, Decoding::default(), &mut out).unwrap();
+        assert_eq!(out, vec![0.0, 1.0]);
+    }
+
+    #[test]
+    fn rejects_bad_blocks() {
+        let used = validate_mask(2, None).unwrap();
+        let mut out = vec![1.0];
+        let e = downmix(Samples::F32(&[0.0, f32::NAN]), 2, &used, Decoding::default(), &mut out);
+        assert!(e.unwrap_err().message.contains("non-finite"));
+        assert_eq!(out, vec![1.0]);
+        assert!(downmix(Samples::F32(&[]), 2, &used, Decoding::default(), &mut out).is_err());
+        assert!(downmix(Samples::F32(&[0.0; 3]), 2, &used, Decoding::default(), &mut out).is_err());
+        assert!(validate_mask(2, Some(&[false, false])).is_err());
+        assert!(validate_mask(2, Some(&[true])).is_err());
+    }
+}

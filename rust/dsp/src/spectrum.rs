@@ -1,0 +1,582 @@
+//! STFT frames, sparse filterbanks, log compression and per-bin normalisation.
+
+use std::sync::Arc;
+
+use realfft::num_complex::Complex;
+use realfft::{RealFftPlanner, RealToComplex};
+
+use crate::error::{DspError, Result};
+
+/// Mel scale used to place the triangle edges.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MelScale {
+    Htk,
+    Slaney,
+}
+
+/// The sparse matrix applied to each power frame.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Filterbank {
+    /// Triangular mel filters built in Hz, as librosa and torchaudio do.
+    Mel {
+        n_mels: usize,
+        f_min: f64,
+        f_max: f64,
+        scale: MelScale,
+        /// Slaney area normalisation (each triangle times 2 / bandwidth).
+        slaney_norm: bool,
+    },
+    /// AVID's pooling: keep bin 0 and average bins 1..n_fft/2 in adjacent pairs.
+    AvidPairs,
+}
+
+/// How band power becomes a feature.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Compression {
+    /// `10 log10(max(amin, p)) - 10 log10(max(amin, reference))`, then, over the whole window,
+    /// clamped from below at `max - top_db`.
+    Db {
+        amin: f32,
+        reference: f32,
+        top_db: Option<f32>,
+    },
+    /// Natural log of `p + eps` (BYOL-A).
+    Ln { eps: f32 },
+}
+
+/// Everything that defines the spectrogram of a window of model-rate samples.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SpecConfig {
+    pub sample_rate: u32,
+    pub n_fft: usize,
+    pub win_length: usize,
+    pub hop: usize,
+    /// Frames per window (T).
+    pub n_frames: usize,
+    /// Centred frames over a fixed window of `window_samples` (AVID), padded at both ends;
+    /// otherwise frames sit on the absolute sample grid and the window is the last T of them.
+    pub center: bool,
+    /// Reflect padding (true) or zeros, for centred frames.
+    pub reflect: bool,
+    /// Samples per window for centred frames (ignored otherwise).
+    pub window_samples: usize,
+    pub filterbank: Filterbank,
+    pub compression: Compression,
+    /// Per-bin (mean, std); features become (x - mean) / (std + norm_eps).
+    pub norm: Option<(Vec<f32>, Vec<f32>)>,
+    pub norm_eps: f32,
+}
+
+impl SpecConfig {
+    /// Number of feature bins (F).
+    pub fn n_bins(&self) -> usize {
+        match &self.filterbank {
+            Filterbank::Mel { n_mels, .. } => *n_mels,
+            Filterbank::AvidPairs => self.n_fft / 4 + 1,
+        }
+    }
+
+    /// Model-rate samples a window covers.
+    pub fn span(&self) -> usize {
+        if self.center {
+            self.window_samples
+        } else {
+            (self.n_frames - 1) * self.hop + self.n_fft
+        }
+    }
+
+    /// Checks every field; the message names the field and its value.
+    pub fn validate(&self) -> Result<()> {
+        let v = |m: String| Err(DspError::value(m));
+        if self.sample_rate == 0 {
+            return v("model_rate_hz=0: must be positive".into());
+        }
+        if self.n_fft < 2 || self.n_fft % 2 != 0 || self.n_fft > 1 << 16 {
+            return v(format!("n_fft={}: must be even, in 2..=65536", self.n_fft));
+        }
+        if self.win_length == 0 || self.win_length > self.n_fft {
+            return v(format!(
+                "win_length={}: must be in 1..=n_fft ({}); a window longer than n_fft is impossible",
+                self.win_length, self.n_fft
+            ));
+        }
+        if self.hop == 0 {
+            return v("hop_length=0: must be positive".into());
+        }
+        if self.n_frames == 0 || self.n_frames > 100_000 {
+            return v(format!("n_frames={}: must be in 1..=100000", self.n_frames));
+        }
+        if self.center {
+            let pad = self.n_fft / 2;
+            if self.window_samples <= pad || self.window_samples > 1 << 26 {
+                return v(format!(
+                    "window_samples={}: a centred window must be longer than n_fft/2 ({pad})",
+                    self.window_samples
+                ));
+            }
+            let avail = 1 + self.window_samples / self.hop;
+            if self.n_frames > avail {
+                return v(format!(
+                    "n_frames={}: a centred window of {} samples at hop {} has only {avail} frames",
+                    self.n_frames, self.window_samples, self.hop
+                ));
+            }
+        }
+        let nyquist = self.sample_rate as f64 / 2.0;
+        match &self.filterbank {
+            Filterbank::Mel {
+                n_mels,
+                f_min,
+                f_max,
+                ..
+            } => {
+                if *n_mels == 0 || *n_mels > 4096 {
+                    return v(format!("n_mels={n_mels}: must be in 1..=4096"));
+                }
+                if !f_min.is_finite() || *f_min < 0.0 {
+                    return v(format!("f_min={f_min}: must be finite and >= 0"));
+                }
+                if !f_max.is_finite() || *f_max > nyquist + 1e-9 {
+                    return v(format!(
+                        "f_max={f_max}: must not exceed the Nyquist frequency ({nyquist} Hz)"
+                    ));
+                }
+                if f_max <= f_min {
+                    return v(format!("f_max={f_max}: must be above f_min ({f_min})"));
+                }
+            }
+            Filterbank::AvidPairs => {
+                if self.n_fft % 4 != 0 {
+                    return v(format!(
+                        "n_fft={}: AVID pair pooling needs n_fft divisible by 4",
+                        self.n_fft
+                    ));
+                }
+            }
+        }
+        match self.compression {
+            Compression::Db {
+                amin,
+                reference,
+                top_db,
+            } => {
+                if !(amin.is_finite() && amin > 0.0) {
+                    return v(format!("amin={amin}: must be finite and > 0"));
+                }
+                if !(reference.is_finite() && reference > 0.0) {
+                    return v(format!("ref={reference}: must be finite and > 0"));
+                }
+                if let Some(t) = top_db {
+                    if !(t.is_finite() && t >= 0.0) {
+                        return v(format!("top_db={t}: must be finite and >= 0 (or None)"));
+                    }
+                }
+            }
+            Compression::Ln { eps } => {
+                if !(eps.is_finite() && eps > 0.0) {
+                    return v(format!("log_eps={eps}: must be finite and > 0"));
+                }
+            }
+        }
+        if let Some((mean, std)) = &self.norm {
+            let f = self.n_bins();
+            if mean.len() != f || std.len() != f {
+                return v(format!(
+                    "normalization has {} means and {} stds, expected {f} each (one per bin)",
+                    mean.len(),
+                    std.len()
+                ));
+            }
+            if let Some(x) = mean.iter().find(|x| !x.is_finite()) {
+                return v(format!("norm_mean holds a non-finite value ({x})"));
+            }
+            for s in std {
+                if !(s.is_finite() && s + self.norm_eps > 0.0) {
+                    return v(format!("norm_std holds {s}: each std + norm_eps must be > 0"));
+                }
+            }
+        }
+        if !(self.norm_eps.is_finite() && self.norm_eps >= 0.0) {
+            return v(format!("norm_eps={}: must be finite and >= 0", self.norm_eps));
+        }
+        Ok(())
+    }
+}
+
+fn hz_to_mel(f: f64, scale: MelScale) -> f64 {
+    match scale {
+        MelScale::Htk => 2595.0 * (1.0 + f / 700.0).log10(),
+        MelScale::Slaney => {
+            let f_sp = 200.0 / 3.0;
+            let min_log_hz = 1000.0;
+            let min_log_mel = min_log_hz / f_sp;
+            let logstep = 6.4f64.ln() / 27.0;
+            if f >= min_log_hz {
+                min_log_mel + (f / min_log_hz).ln() / logstep
+            } else {
+                f / f_sp
+            }
+        }
+    }
+}
+
+fn mel_to_hz(m: f64, scale: MelScale) -> f64 {
+    match scale {
+        MelScale::Htk => 700.0 * (10f64.powf(m / 2595.0) - 1.0),
+        MelScale::Slaney => {
+            let f_sp = 200.0 / 3.0;
+            let min_log_hz = 1000.0;
+            let min_log_mel = min_log_hz / f_sp;
+            let logstep = 6.4f64.ln() / 27.0;
+            if m >= min_log_mel {
+                min_log_hz * (logstep * (m - min_log_mel)).exp()
+            } else {
+                f_sp * m
+            }
+        }
+    }
+}
+
+/// A sparse (banded) matrix: each output band is a contiguous run of weighted FFT bins.
+#[derive(Debug, Clone)]
+pub struct SparseBank {
+    /// (first bin, offset into `weights`, number of weights) per band.
+    pub bands: Vec<(usize, usize, usize)>,
+    pub weights: Vec<f32>,
+}
+
+impl SparseBank {
+    /// Builds the bank for a config (the dense weights in f64, stored as f32 like librosa).
+    pub fn build(cfg: &SpecConfig) -> SparseBank {
+        let n_freqs = cfg.n_fft / 2 + 1;
+        let mut bands = Vec::new();
+        let mut weights = Vec::new();
+        match &cfg.filterbank {
+            Filterbank::Mel {
+                n_mels,
+                f_min,
+                f_max,
+                scale,
+                slaney_norm,
+            } => {
+                let m_min = hz_to_mel(*f_min, *scale);
+                let m_max = hz_to_mel(*f_max, *scale);
+                let pts: Vec<f64> = (0..n_mels + 2)
+                    .map(|i| {
+                        let m = m_min + (m_max - m_min) * i as f64 / (n_mels + 1) as f64;
+                        mel_to_hz(m, *scale)
+                    })
+                    .collect();
+                let freqs: Vec<f64> = (0..n_freqs)
+                    .map(|k| k as f64 * cfg.sample_rate as f64 / cfg.n_fft as f64)
+                    .collect();
+                for i in 0..*n_mels {
+                    let (lo, c, hi) = (pts[i], pts[i + 1], pts[i + 2]);
+                    let enorm = if *slaney_norm { 2.0 / (hi - lo) } else { 1.0 };
+                    let row: Vec<f32> = freqs
+                        .iter()
+                        .map(|&f| {
+                            let lower = (f - lo) / (c - lo);
+                            let upper = (hi - f) / (hi - c);
+                            (lower.min(upper).max(0.0) * enorm) as f32
+                        })
+                        .collect();
+                    let first = row.iter().position(|&w| w != 0.0);
+                    match first {
+                        None => bands.push((0, weights.len(), 0)),
+                        Some(a) => {
+                            let b = row.iter().rposition(|&w| w != 0.0).unwrap_or(a) + 1;
+                            bands.push((a, weights.len(), b - a));
+                            weights.extend_from_slice(&row[a..b]);
+                        }
+                    }
+                }
+            }
+            Filterbank::AvidPairs => {
+                bands.push((0, 0, 1));
+                weights.push(1.0);
+                for i in 1..=cfg.n_fft / 4 {
+                    bands.push((2 * i - 1, weights.len(), 2));
+                    weights.extend_from_slice(&[0.5, 0.5]);
+                }
+            }
+        }
+        SparseBank { bands, weights }
+    }
+
+    #[inline]
+    fn apply(&self, power: &[f32], out: &mut [f32]) {
+        for (o, &(start, off, len)) in out.iter_mut().zip(&self.bands) {
+            let p = &power[start..start + len];
+            let w = &self.weights[off..off + len];
+            let mut acc = 0.0f32;
+            for i in 0..len {
+                acc += p[i] * w[i];
+            }
+            *o = acc;
+        }
+    }
+}
+
+/// The precomputed parts of a config: window, FFT plan, filterbank. Shared between threads.
+pub struct Engine {
+    pub cfg: SpecConfig,
+    window: Vec<f32>,
+    fft: Arc<dyn RealToComplex<f32>>,
+    pub bank: SparseBank,
+    db_offset: f32,
+    norm_mean: Vec<f32>,
+    norm_denom: Vec<f32>,
+}
+
+/// Per-thread scratch space for one frame.
+pub struct Worker {
+    buf: Vec<f32>,
+    spec: Vec<Complex<f32>>,
+    scratch: Vec<Complex<f32>>,
+    power: Vec<f32>,
+    padded: Vec<f32>,
+}
+
+impl std::fmt::Debug for Engine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Engine").field("cfg", &self.cfg).finish()
+    }
+}
+
+impl Engine {
+    pub fn new(cfg: SpecConfig) -> Result<Engine> {
+        cfg.validate()?;
+        let mut window = vec![0.0f32; cfg.n_fft];
+        let left = (cfg.n_fft - cfg.win_length) / 2;
+        for i in 0..cfg.win_length {
+            let phase = 2.0 * std::f64::consts::PI * i as f64 / cfg.win_length as f64;
+            window[left + i] = (0.5 - 0.5 * phase.cos()) as f32;
+        }
+        let fft = RealFftPlanner::<f32>::new().plan_fft_forward(cfg.n_fft);
+        let bank = SparseBank::build(&cfg);
+        let db_offset = match cfg.compression {
+            Compression::Db {
+                amin, reference, ..
+            } => 10.0 * amin.max(reference).log10(),
+            Compression::Ln { .. } => 0.0,
+        };
+        let (norm_mean, norm_denom) = match &cfg.norm {
+            Some((m, s)) => (m.clone(), s.iter().map(|s| s + cfg.norm_eps).collect()),
+            None => (Vec::new(), Vec::new()),
+        };
+        Ok(Engine {
+            cfg,
+            window,
+            fft,
+            bank,
+            db_offset,
+            norm_mean,
+            norm_denom,
+        })
+    }
+
+    pub fn n_bins(&self) -> usize {
+        self.cfg.n_bins()
+    }
+
+    pub fn worker(&self) -> Worker {
+        Worker {
+            buf: self.fft.make_input_vec(),
+            spec: self.fft.make_output_vec(),
+            scratch: self.fft.make_scratch_vec(),
+            power: vec![0.0; self.cfg.n_fft / 2 + 1],
+            padded: Vec::new(),
+        }
+    }
+
+    /// Features of one frame (n_fft samples), before the window-wide clamp and normalisation.
+    pub fn frame(&self, w: &mut Worker, input: &[f32], out: &mut [f32]) {
+        for ((b, x), win) in w.buf.iter_mut().zip(input).zip(&self.window) {
+            *b = x * win;
+        }
+        if self
+            .fft
+            .process_with_scratch(&mut w.buf, &mut w.spec, &mut w.scratch)
+            .is_err()
+        {
+            out.fill(f32::NAN);
+            return;
+        }
+        for (p, c) in w.power.iter_mut().zip(&w.spec) {
+            *p = c.re * c.re + c.im * c.im;
+        }
+        self.bank.apply(&w.power, out);
+        match self.cfg.compression {
+            Compression::Db { amin, .. } => {
+                for v in out.iter_mut() {
+                    *v = 10.0 * v.max(amin).log10() - self.db_offset;
+                }
+            }
+            Compression::Ln { eps } => {
+                for v in out.iter_mut() {
+                    *v = (*v + eps).ln();
+                }
+            }
+        }
+    }
+
+    /// The window-wide steps: the top_db clamp over all (T x F) values, then normalisation.
+    pub fn finalize(&self, rows: &mut [f32]) {
+        if let Compression::Db {
+            top_db: Some(top), ..
+        } = self.cfg.compression
+        {
+            let peak = rows.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            let floor = peak - top;
+            for v in rows.iter_mut() {
+                *v = v.max(floor);
+            }
+        }
+        if !self.norm_mean.is_empty() {
+            let f = self.n_bins();
+            for row in rows.chunks_exact_mut(f) {
+                for ((v, m), d) in row.iter_mut().zip(&self.norm_mean).zip(&self.norm_denom) {
+                    *v = (*v - m) / d;
+                }
+            }
+        }
+    }
+
+    /// A centred window: `samples` are the window's `window_samples` model-rate samples;
+    /// writes the finished (T x F) spectrogram.
+    pub fn centred_window(&self, w: &mut Worker, samples: &[f32], out: &mut [f32]) {
+        let pad = self.cfg.n_fft / 2;
+        let n = samples.len();
+        let mut padded = std::mem::take(&mut w.padded);
+        padded.clear();
+        padded.resize(n + 2 * pad, 0.0);
+        padded[pad..pad + n].copy_from_slice(samples);
+        if self.cfg.reflect {
+            for i in 0..pad {
+                padded[pad - 1 - i] = samples[(i + 1).min(n - 1)];
+                padded[pad + n + i] = samples[n.saturating_sub(2 + i)];
+            }
+        }
+        let f = self.n_bins();
+        for (t, row) in out.chunks_exact_mut(f).enumerate().take(self.cfg.n_frames) {
+            let s = t * self.cfg.hop;
+            self.frame(w, &padded[s..s + self.cfg.n_fft], row);
+        }
+        w.padded = padded;
+        self.finalize(out);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub fn paper() -> SpecConfig {
+        SpecConfig {
+            sample_rate: 16000,
+            n_fft: 1024,
+            win_length: 1024,
+            hop: 160,
+            n_frames: 200,
+            center: false,
+            reflect: true,
+            window_samples: 0,
+            filterbank: Filterbank::Mel {
+                n_mels: 128,
+                f_min: 0.0,
+                f_max: 8000.0,
+                scale: MelScale::Htk,
+                slaney_norm: false,
+            },
+            compression: Compression::Db {
+                amin: 1e-10,
+                reference: 1.0,
+                top_db: Some(100.0),
+            },
+            norm: None,
+            norm_eps: 0.0,
+        }
+    }
+
+    #[test]
+    fn mel_bank_is_sparse_and_peaks_at_one() {
+        let bank = SparseBank::build(&paper());
+        assert_eq!(bank.bands.len(), 128);
+        assert!(bank.weights.len() < 1200, "{} weights", bank.weights.len());
+        let peak = bank.weights.iter().fold(0.0f32, |m, &w| m.max(w));
+        assert!(peak <= 1.0 && peak > 0.9);
+    }
+
+    #[test]
+    fn slaney_scale_round_trips() {
+        for f in [0.0, 300.0, 999.0, 1000.0, 4321.0, 8000.0] {
+            for s in [MelScale::Htk, MelScale::Slaney] {
+                assert!((mel_to_hz(hz_to_mel(f, s), s) - f).abs() < 1e-6);
+            }
+        }
+        assert!((hz_to_mel(1000.0, MelScale::Slaney) - 15.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn sine_lands_in_the_right_band_and_silence_is_floor() {
+        let e = Engine::new(paper()).unwrap();
+        let mut w = e.worker();
+        let x: Vec<f32> = (0..1024)
+            .map(|i| (2.0 * std::f32::consts::PI * 1000.0 * i as f32 / 16000.0).sin())
+            .collect();
+        let mut out = vec![0.0; 128];
+        e.frame(&mut w, &x, &mut out);
+        let best = (0..128).max_by(|&a, &b| out[a].total_cmp(&out[b])).unwrap();
+        let centre = 700.0 * (10f64.powf((best + 1) as f64 * 2840.03 / 129.0 / 2595.0) - 1.0);
+        assert!((centre - 1000.0).abs() < 100.0, "band {best} centre {centre}");
+        e.frame(&mut w, &[0.0; 1024], &mut out);
+        assert!(out.iter().all(|&v| (v + 100.0).abs() < 1e-4));
+    }
+
+    #[test]
+    fn top_db_clamps_over_the_whole_window() {
+        let e = Engine::new(paper()).unwrap();
+        let mut rows = vec![-150.0f32; 256];
+        rows[3] = 10.0;
+        e.finalize(&mut rows);
+        assert_eq!(rows[3], 10.0);
+        assert_eq!(rows[200], -90.0);
+    }
+
+    #[test]
+    fn bad_configs_are_rejected_with_names() {
+        let mut c = paper();
+        c.hop = 0;
+        assert!(c.validate().unwrap_err().message.contains("hop_length=0"));
+        let mut c = paper();
+        c.win_length = 2048;
+        assert!(c.validate().unwrap_err().message.contains("win_length=2048"));
+        let mut c = paper();
+        c.filterbank = Filterbank::Mel {
+            n_mels: 64,
+            f_min: 0.0,
+            f_max: 9000.0,
+            scale: MelScale::Htk,
+            slaney_norm: false,
+        };
+        assert!(c.validate().unwrap_err().message.contains("f_max=9000"));
+        let mut c = paper();
+        c.norm = Some((vec![0.0; 3], vec![1.0; 3]));
+        assert!(c.validate().is_err());
+    }
+
+    #[test]
+    fn avid_pairs_pool_power() {
+        let mut c = paper();
+        c.filterbank = Filterbank::AvidPairs;
+        let bank = SparseBank::build(&c);
+        assert_eq!(bank.bands.len(), 257);
+        let power: Vec<f32> = (0..513).map(|i| i as f32).collect();
+        let mut out = vec![0.0; 257];
+        bank.apply(&power, &mut out);
+        assert_eq!(out[0], 0.0);
+        assert_eq!(out[1], 1.5);
+        assert_eq!(out[256], 511.5);
+    }
+}

@@ -1,0 +1,194 @@
+"""Quasi open-loop executor on an exact clock: which action runs at which tick, drops, stale
+replies, the horizon warning and the watchdog. Real safety layer, real (ideal) arm."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+
+from client.arms.kinematic import KinematicArm
+from client.clocks import ManualClock
+from client.executor import ActionChunk, Executor, LocalPolicy, min_horizon
+from client.safety import SafetyLayer
+
+DT = 1 / 30
+
+
+def _tagged_policy(horizon: int):
+    """Chunk k's action i is tagged so executed actions can be traced: dx = 1e-4 * k,
+    dy = 1e-5 * i (small, so the safety layer passes them unchanged)."""
+    counter = {"k": 0}
+
+    def fn(t_obs: float) -> np.ndarray:
+        counter["k"] += 1
+        a = np.zeros((horizon, 6))
+        a[:, 0] = 1e-4 * counter["k"]
+        a[:, 1] = 1e-5 * np.arange(horizon)
+        return a
+
+    return fn
+
+
+def _setup(latency_s: float, horizon: int = 8, h: int = 2, **kw):
+    clock = ManualClock()
+    arm = KinematicArm(clock)
+    safety = SafetyLayer(arm, clock)
+    policy = LocalPolicy(_tagged_policy(horizon), clock, latency_s=latency_s)
+    infos = []
+    ex = Executor(safety, policy, clock, h=h, on_tick=infos.append, **kw)
+    return ex, arm, clock, policy, infos
+
+
+def _trace(infos) -> list[tuple[int, int] | None]:
+    return [None if i.request_id is None else (i.request_id, i.action_index) for i in infos]
+
+
+def test_min_horizon() -> None:
+    assert min_horizon(2, 0.0, DT) == 2
+    assert min_horizon(2, DT, DT) == 3
+    assert min_horizon(2, 0.1, DT) == 5
+    assert min_horizon(2, 0.101, DT) == 6
+
+
+def test_zero_latency_runs_h_fresh_actions_per_chunk() -> None:
+    ex, _arm, _, _, infos = _setup(latency_s=0.0)
+    stats = ex.run(max_ticks=9)
+    # Tick 0 requests; each chunk's first two actions then run back to back.
+    assert _trace(infos) == [None, (1, 0), (1, 1), (2, 0), (2, 1), (3, 0), (3, 1), (4, 0), (4, 1)]
+    assert stats.dropped_due == 0 and stats.stale_replies == 0 and stats.starved_ticks == 0
+    # Every executed action reached the arm unchanged (tags visible in the commanded deltas).
+    executed = [i for i in infos if i.action is not None]
+    np.testing.assert_allclose(executed[2].action[:2], [2e-4, 0.0], atol=1e-7)
+    np.testing.assert_allclose(executed[3].action[:2], [2e-4, 1e-5], atol=1e-7)
+
+
+def test_latency_drops_already_due_actions_and_bridges_with_the_old_chunk() -> None:
+    # 100 ms = 3 control periods: on arrival, actions 0 and 1 (due at +1 and +2 dt) are late.
+    ex, arm, _clock, _, infos = _setup(latency_s=0.1)
+    stats = ex.run(max_ticks=15)
+    trace = _trace(infos)
+    assert trace[:3] == [None, None, None]
+    # Chunk 1 arrives at tick 3 and runs action 2 (due at 3 dt); after 2 fresh actions (tick 4)
+    # chunk 2 is requested at t = 4 dt and arrives at tick 7; ticks 5, 6 run chunk 1's 4 and 5.
+    assert trace[3:11] == [(1, 2), (1, 3), (1, 4), (1, 5), (2, 2), (2, 3), (2, 4), (2, 5)]
+    for info in infos[3:]:
+        # Each action ran exactly at its due time t_obs + (i + 1) dt.
+        t_obs = {1: 0.0, 2: 4 * DT, 3: 8 * DT, 4: 12 * DT}[info.request_id]
+        assert info.time_s == pytest.approx(t_obs + (info.action_index + 1) * DT)
+    assert stats.dropped_due == 2 * 3
+    assert stats.starved_ticks == 0 and not stats.horizon_short
+    assert ex.safety.interventions["watchdog"] == 0  # the arm never had to wait
+    assert arm.holds == 1  # only the hold at the end of run()
+    assert stats.latency_quantile_s(0.5) == pytest.approx(0.1)
+
+
+def test_short_horizon_warns_starves_and_the_watchdog_holds(caplog) -> None:
+    # 100 ms latency needs H >= 2 + 3 = 5; with H = 4 each chunk runs out two ticks early.
+    ex, arm, _, _, infos = _setup(latency_s=0.1, horizon=4)
+    with caplog.at_level(logging.WARNING, logger="client.executor"):
+        stats = ex.run(max_ticks=40)
+    assert stats.horizon_short
+    assert any("too short for the measured latency" in r.message for r in caplog.records)
+    assert _trace(infos)[3:9] == [(1, 2), (1, 3), None, None, (2, 2), (2, 3)]
+    assert stats.starved_ticks >= 2
+    # Held at tick 5, one period after the last command (tick 4).
+    assert ex.safety.interventions["watchdog"] >= 1 and arm.holds >= 1
+    assert (
+        infos[5].safety is None and ex.safety.interventions["watchdog"] == stats.starved_ticks // 2
+    )
+
+
+def test_watchdog_holds_one_period_after_the_last_action_when_replies_stop() -> None:
+    ex, arm, _clock, policy, infos = _setup(latency_s=0.0, horizon=3)
+    ex.run(max_ticks=4)  # chunk 1 runs (1,0), (1,1) and chunk 2 is requested at tick 2
+    policy.latency_s = 100.0  # the server goes silent from chunk 3 on
+    ex.run(max_ticks=6)
+    trace = _trace(infos)
+    last_exec = max(k for k, t in enumerate(trace) if t is not None)
+    assert trace[last_exec] == (2, 2)  # chunk 2 was used to its end
+    hold_ticks = [k for k, i in enumerate(infos) if i.safety is None and k > last_exec]
+    assert arm.holds == 1 + 2  # the watchdog's, and one at the end of each run()
+    # Deadline = last command + dt: the watchdog held at the very next tick.
+    assert ex.safety.interventions["watchdog"] == 1
+    assert hold_ticks[0] == last_exec + 1
+
+
+def test_reply_for_an_older_request_is_never_executed() -> None:
+    # Reply 1 takes 0.5 s; the executor re-asks after 0.3 s, gets reply 2 at 0.35 s, and
+    # reply 1 arrives stale at 0.5 s.
+    ex, _arm, _, policy, infos = _setup(latency_s=0.5, request_timeout_s=0.3)
+    ex.run(max_ticks=1)
+    policy.latency_s = 0.05
+    stats = ex.run(max_ticks=40)
+    ids = {i.request_id for i in infos if i.request_id is not None}
+    assert 1 not in ids
+    assert stats.stale_replies == 1 and stats.request_timeouts == 1
+    assert 2 in ids
+
+
+def test_reply_with_a_different_observation_time_is_dropped() -> None:
+    clock = ManualClock()
+    arm = KinematicArm(clock)
+
+    class Liar(LocalPolicy):
+        def poll(self):
+            return [
+                ActionChunk(c.request_id, c.observation_time_s + 0.5, c.actions)
+                for c in super().poll()
+            ]
+
+    ex = Executor(SafetyLayer(arm, clock), Liar(_tagged_policy(8), clock), clock)
+    stats = ex.run(max_ticks=5)
+    assert stats.executed == 0 and stats.stale_replies >= 1
+
+
+def test_a_late_loop_skips_ticks_and_their_actions() -> None:
+    ex, _arm, clock, _, infos = _setup(latency_s=0.0)
+
+    def before_tick(t: float) -> None:
+        if len(infos) == 4:  # the 5th tick (t = 4 dt) takes 2.5 periods
+            clock.advance(2.5 * DT)
+
+    stats = ex.run(max_ticks=8, before_tick=before_tick)
+    times = [round(i.time_s / DT, 6) for i in infos]
+    assert times == [0, 1, 2, 3, 4, 6, 7, 8]
+    # Tick 5 dt was skipped, not run late, and chunk 3 (observed at 4 dt, seen at 6 dt) lost
+    # its action for 5 dt; the schedule carried on on the grid.
+    assert _trace(infos) == [None, (1, 0), (1, 1), (2, 0), (2, 1), (3, 1), (3, 2), (4, 0)]
+    assert stats.missed_ticks == 1 and stats.dropped_due == 1
+
+
+def test_run_duration_and_control_dt_mismatch() -> None:
+    ex, _, clock, _, infos = _setup(latency_s=0.0)
+    ex.run(duration_s=1.0)
+    assert len(infos) == 31  # t = 0, dt, ..., 30 dt
+    assert clock.now() == pytest.approx(1.0)
+    clock2 = ManualClock()
+    arm2 = KinematicArm(clock2)
+    ex2 = Executor(
+        SafetyLayer(arm2, clock2), LocalPolicy(lambda t: np.zeros((8, 6)), clock2), clock2
+    )
+
+    class WrongDt(LocalPolicy):
+        def poll(self):
+            return [
+                ActionChunk(c.request_id, c.observation_time_s, c.actions, 0.1)
+                for c in super().poll()
+            ]
+
+    ex2.policy = WrongDt(lambda t: np.zeros((8, 6)), clock2)
+    with pytest.raises(ValueError, match="control_dt_s"):
+        ex2.run(max_ticks=3)
+
+
+def test_bad_arguments() -> None:
+    clock = ManualClock()
+    arm = KinematicArm(clock)
+    safety = SafetyLayer(arm, clock)
+    policy = LocalPolicy(lambda t: np.zeros((8, 6)), clock)
+    with pytest.raises(ValueError, match="h must be"):
+        Executor(safety, policy, clock, h=0)
+    with pytest.raises(ValueError, match="actions must have shape"):
+        ActionChunk(1, 0.0, np.zeros((8, 5)))
