@@ -41,8 +41,10 @@ __all__ = [
     "PRESETS",
     "AudioWindow",
     "FrontendConfig",
+    "Resampler",
     "StreamingFrontend",
     "avid_norm_stats",
+    "model_samples_complete",
     "resample",
     "spectrogram",
     "spectrogram_batch",
@@ -185,7 +187,9 @@ class FrontendConfig:
         return self.span_samples / self.model_rate_hz
 
     def with_normalization(
-        self, mean: Sequence[float] | np.ndarray, std: Sequence[float] | np.ndarray,
+        self,
+        mean: Sequence[float] | np.ndarray,
+        std: Sequence[float] | np.ndarray,
         eps: float | None = None,
     ) -> FrontendConfig:
         """The same config with per-bin statistics (from training): (x - mean) / (std + eps)."""
@@ -245,10 +249,16 @@ class FrontendConfig:
         return cls.from_dict(json.loads(text))
 
 
-_INT_FIELDS = ("model_rate_hz", "n_fft", "win_length", "hop_length", "n_frames", "n_mels",
-               "lowpass_filter_width")
-_FLOAT_FIELDS = ("f_min", "amin", "ref", "log_eps", "norm_eps", "adc_bias", "adc_scale",
-                 "rolloff")
+_INT_FIELDS = (
+    "model_rate_hz",
+    "n_fft",
+    "win_length",
+    "hop_length",
+    "n_frames",
+    "n_mels",
+    "lowpass_filter_width",
+)
+_FLOAT_FIELDS = ("f_min", "amin", "ref", "log_eps", "norm_eps", "adc_bias", "adc_scale", "rolloff")
 _STR_CHOICES = {
     "pad_mode": ("reflect", "constant"),
     "filterbank": ("mel", "avid_pairs"),
@@ -462,9 +472,32 @@ def resample(x: np.ndarray, orig_freq: int, new_freq: int) -> np.ndarray:
     with its defaults (Hann-windowed sinc, width 6, rolloff 0.99). For tests and tools."""
     if not isinstance(x, np.ndarray) or x.dtype != np.float32 or x.ndim != 1:
         raise TypeError("x: expected a 1-D float32 numpy array")
-    return _native.resample(
-        np.ascontiguousarray(x), _check_rate(orig_freq), _check_rate(new_freq)
-    )
+    return _native.resample(np.ascontiguousarray(x), _check_rate(orig_freq), _check_rate(new_freq))
+
+
+class Resampler:
+    """Streaming mono resampler with torchaudio's filter; `push` returns the outputs each block
+    completes, `finish` the rest, so the concatenation equals `resample` of the whole signal."""
+
+    def __init__(self, orig_freq: int, new_freq: int) -> None:
+        self.orig_freq = _check_rate(orig_freq)
+        self.new_freq = _check_rate(new_freq)
+        self._r = _native.NativeResampler(self.orig_freq, self.new_freq)
+
+    def push(self, x: np.ndarray) -> np.ndarray:
+        if not isinstance(x, np.ndarray) or x.dtype != np.float32 or x.ndim != 1:
+            raise TypeError("x: expected a 1-D float32 numpy array")
+        return self._r.push(np.ascontiguousarray(x))
+
+    def finish(self) -> np.ndarray:
+        return self._r.finish()
+
+
+def model_samples_complete(n: int, rate: int, config: FrontendConfig | str | None = None) -> int:
+    """Model-rate samples that exist after `n` capture samples at `rate`: those whose resampler
+    support lies entirely before `n` (the window after `n` is built from exactly these)."""
+    cfg = _check_config(config)
+    return int(cfg._compiled.model_samples_complete(_check_rate(rate), int(n)))
 
 
 # -- streaming API -----------------------------------------------------------------------------

@@ -24,12 +24,47 @@ from ht_service.bundle import (
     verify_bundle,
 )
 
-__all__ = ["ActResult", "BundlePolicy", "default_threads", "select_frame_indices"]
+__all__ = [
+    "ActResult",
+    "BundlePolicy",
+    "default_threads",
+    "frame_indices",
+    "select_frame_indices",
+]
 
 
 def default_threads() -> int:
     """ONNX Runtime intra-op threads when none is configured: the CPU count, at most 4."""
     return max(1, min(4, os.cpu_count() or 1))
+
+
+def frame_indices(
+    frame_times: np.ndarray | Sequence[float],
+    t_obs: np.ndarray | Sequence[float],
+    offsets: Sequence[int],
+    camera_rate_hz: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The frames observations at times ``t_obs`` look at: ``(cur (T,), idx (T, n_offsets))``.
+
+    ``cur`` is the latest frame captured at or before each time (the first frame if none is);
+    for offset k the frame nearest to ``frame_times[cur] + k / camera_rate_hz``, never one after
+    ``cur``; before the first frame, the first frame (the paper's "repeat the first frame"). This
+    is the same definition as training's ``ht_service.policy.dataset.frame_indices_for_steps``
+    (a test holds them equal); the streaming server and scoring use it, so all agree.
+    """
+    ft = np.asarray(frame_times, dtype=np.float64)
+    if ft.ndim != 1 or ft.size == 0:
+        raise ValueError(f"frame_times must be a non-empty 1-D sequence, got shape {ft.shape}")
+    if not camera_rate_hz > 0:
+        raise ValueError(f"camera_rate_hz must be positive, got {camera_rate_hz!r}")
+    t = np.atleast_1d(np.asarray(t_obs, dtype=np.float64))
+    cur = np.clip(np.searchsorted(ft, t + 1e-9, side="right") - 1, 0, ft.size - 1)
+    targets = ft[cur][:, None] + np.asarray(offsets, dtype=np.float64)[None, :] / camera_rate_hz
+    hi = np.clip(np.searchsorted(ft, targets), 0, ft.size - 1)
+    lo = np.clip(hi - 1, 0, ft.size - 1)
+    nearest = np.where(np.abs(ft[lo] - targets) <= np.abs(ft[hi] - targets), lo, hi)
+    nearest = np.minimum(nearest, cur[:, None])
+    return cur.astype(np.int64), nearest.astype(np.int64)
 
 
 def select_frame_indices(
@@ -38,22 +73,9 @@ def select_frame_indices(
     offsets: Sequence[int],
     camera_rate_hz: float,
 ) -> list[int]:
-    """Indices of the frames an observation at ``t_obs`` looks at, one per offset.
-
-    For offset k (camera frames, <= 0) the frame with the latest capture time at or before
-    ``t_obs + (k + 0.5) / camera_rate_hz`` (half a frame of tolerance); where no frame is that old,
-    the first frame (the paper's "repeat the first frame" rule). ``frame_times`` must be
-    ascending. Shared by the streaming server, single-shot scoring and ``ht score`` so they all
-    pick the same frames.
-    """
-    times = np.asarray(frame_times, dtype=np.float64)
-    if times.ndim != 1 or times.size == 0:
-        raise ValueError(f"frame_times must be a non-empty 1-D sequence, got shape {times.shape}")
-    if camera_rate_hz <= 0:
-        raise ValueError(f"camera_rate_hz must be positive, got {camera_rate_hz!r}")
-    targets = t_obs + (np.asarray(offsets, dtype=np.float64) + 0.5) / camera_rate_hz
-    idx = np.searchsorted(times, targets, side="right") - 1
-    return [int(i) for i in np.clip(idx, 0, times.size - 1)]
+    """:func:`frame_indices` for one observation time: one frame index per offset."""
+    _, idx = frame_indices(frame_times, [t_obs], offsets, camera_rate_hz)
+    return [int(i) for i in idx[0]]
 
 
 @dataclass

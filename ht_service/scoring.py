@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from ht_service.bundle import ACTION_DIMS
-from ht_service.runtime import BundlePolicy, select_frame_indices
+from ht_service.runtime import BundlePolicy, frame_indices
 
 __all__ = [
     "EpisodeScore",
@@ -41,10 +41,9 @@ class ScoreCancelled(Exception):
 
 
 def audio_end_row(reader: Any, t_s: float) -> int:
-    """Row index (exclusive end) of the audio window for an observation at ``t_s``.
-
-    The audio captured up to the step's time, shifted by the episode's calibrated mic latency
-    (audio timestamps lag the camera's by ``mic_latency_s``), clipped to the recording.
+    """Row index (exclusive end) of the audio window for an observation whose current frame was
+    captured at ``t_s``: the audio up to that time plus the episode's calibrated mic latency,
+    mapped by the fitted audio clock and clipped to the recording (as in training).
     """
     latency = float(reader.meta.get("mic_latency_s", 0.0) or 0.0)
     row = int(reader.sample_at_time(t_s + latency))
@@ -152,16 +151,11 @@ def _score_reader(
     if reader.n_frames == 0:
         raise ValueError("episode has no camera frames")
     meta = reader.meta
-    camera_rate = float(meta.get("camera_rate_hz") or policy.camera_rate_hz)
+    camera_rate = policy.camera_rate_hz  # offsets are frames at the model's frame rate
     steps = np.arange(0, n_steps, stride)
     times = reader.step_times_s[steps]
-    frame_idx = np.array(
-        [
-            select_frame_indices(reader.frame_times_s, float(t), policy.frame_offsets, camera_rate)
-            for t in times
-        ],
-        dtype=np.int64,
-    )
+    cur, frame_idx = frame_indices(reader.frame_times_s, times, policy.frame_offsets, camera_rate)
+    obs_frame_times = reader.frame_times_s[cur]
     audio = None
     rate = int(meta["audio_rate_hz"])
     if policy.uses_audio:
@@ -189,7 +183,9 @@ def _score_reader(
         frame_emb = np.stack([np.stack([emb_cache[int(i)] for i in row]) for row in idx])
         audio_emb = None
         if audio is not None:
-            ends = np.array([audio_end_row(reader, float(t)) for t in times[sl]], dtype=np.int64)
+            ends = np.array(
+                [audio_end_row(reader, float(t)) for t in obs_frame_times[sl]], dtype=np.int64
+            )
             spec = spectrogram_batch(audio, rate, policy.frontend_config, ends)
             audio_emb = policy.embed_audio(spec)
         chunk = policy.head(frame_emb, audio_emb).astype(np.float64)  # (b, H, 6) robot units

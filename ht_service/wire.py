@@ -136,7 +136,7 @@ def unpack(data: bytes | bytearray | memoryview, max_bytes: int = DEFAULT_MAX_BY
             max_str_len=min(max_bytes, 1 << 20),
             max_array_len=min(max_bytes, 1 << 20),
             max_map_len=min(max_bytes, 1 << 16),
-            max_ext_len=0,
+            max_ext_len=min(max_bytes, 1 << 20),  # ext_hook refuses every extension
         )
     except WireError:
         raise

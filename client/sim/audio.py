@@ -45,9 +45,13 @@ class AudioModel:
     mode_hz: tuple[float, ...] = (1900.0, 4300.0, 7600.0)
     mode_decay_s: tuple[float, ...] = (0.025, 0.012, 0.006)
     # Friction: amplitude = friction_gain * normal force (N) * slip speed (m/s), soft-limited.
-    friction_gain: float = 1.6
+    friction_gain: float = 0.1
     friction_band_hz: tuple[float, float] = (900.0, 9000.0)
-    friction_max: float = 0.45
+    friction_max: float = 0.15
+    # Piezo strain response: a low-frequency pulse proportional to the rate of change of the
+    # normal force (pressing and releasing are heard even without sliding), soft-limited.
+    pressure_gain: float = 0.0006  # V per N/s
+    pressure_max: float = 0.15
     # Motor hum: amplitude = hum_gain * sum |dq| (rad/s); f0 = hum_base_hz + hum_slope * sum|dq|.
     hum_gain: float = 0.004
     hum_base_hz: float = 110.0
@@ -103,6 +107,8 @@ class ContactAudioSynth:
         self._prev_fric = 0.0
         self._prev_hum = 0.0
         self._prev_speed = 0.0
+        self._prev_press = 0.0
+        self._last_force = 0.0
         self.next_sample_index = 0
 
     def add_step(
@@ -115,7 +121,10 @@ class ContactAudioSynth:
         if normal_force >= m.impact_threshold_n and self._prev_force < m.impact_threshold_n:
             impact = m.impact_gain * (abs(approach_speed) + m.impact_floor_mps)
         self._prev_force = normal_force
-        self._pending.append((normal_force, slip_speed, impact, joint_speed))
+        rate = (normal_force - self._last_force) * self.model.rate_hz / self.samples_per_step
+        self._last_force = normal_force
+        press = m.pressure_max * np.tanh(m.pressure_gain * rate / m.pressure_max)
+        self._pending.append((normal_force, slip_speed, impact, joint_speed, press))
 
     @property
     def pending_samples(self) -> int:
@@ -130,7 +139,7 @@ class ContactAudioSynth:
             return np.zeros((0, m.channels), dtype=np.uint16)
         feats = np.asarray(self._pending, dtype=np.float64)
         self._pending.clear()
-        force, slip, impact, jspeed = feats.T
+        force, slip, impact, jspeed, press = feats.T
         sps = self.samples_per_step
         # Envelopes: linear ramps between step values (no zipper clicks).
         fric_amp = m.friction_max * np.tanh(m.friction_gain * force * slip / m.friction_max)
@@ -148,7 +157,9 @@ class ContactAudioSynth:
         rough, self._stick_zi = signal.sosfilt(
             self._stick_sos, self.rng.standard_normal(n), zi=self._stick_zi
         )
-        contact = fric_env * band * (1.0 + 2.0 * np.abs(rough))
+        contact = fric_env * band * (1.0 + np.abs(rough))
+        contact += self._ramp(press, self._prev_press, sps)
+        self._prev_press = float(press[-1])
         # Impacts: impulses (with a little noise burst) into the resonator bank.
         excitation = np.zeros(n)
         hits = np.nonzero(impact)[0]
@@ -163,7 +174,11 @@ class ContactAudioSynth:
             for mode in self._modes:
                 y, mode[2] = signal.lfilter(mode[0], mode[1], excitation, zi=mode[2])
                 contact += y
-        # Motor hum: three harmonics of a speed-dependent fundamental.
+        # Piezo strain response: a low-frequency pulse proportional to the rate of change of the
+    # normal force (pressing and releasing are heard even without sliding), soft-limited.
+    pressure_gain: float = 0.0006  # V per N/s
+    pressure_max: float = 0.15
+    # Motor hum: three harmonics of a speed-dependent fundamental.
         f0 = m.hum_base_hz + m.hum_slope_hz * speed_env
         phase = self._hum_phase + np.cumsum(2 * np.pi * f0 / m.rate_hz)
         self._hum_phase = float(phase[-1] % (2 * np.pi))

@@ -84,7 +84,7 @@ class WaypointExpert:
         return _geometry().pose_delta(before, self.pose())
 
 
-PRESS_M = 0.002  # how far below the known surface the expert aims (a light, steady contact)
+PRESS_M = 0.0015  # how far below the known surface the expert aims (a light, steady contact)
 
 
 def spatula_waypoints(
@@ -97,7 +97,7 @@ def spatula_waypoints(
     z = fz - PRESS_M
     return [
         Waypoint((x0, y0, fz + 0.012), speed_mps=0.08),
-        Waypoint((x0, y0, z), speed_mps=0.015, dwell_s=0.2),
+        Waypoint((x0, y0, z), speed_mps=0.01, dwell_s=0.2),
         Waypoint((x_end, y0, z), speed_mps=0.04),
         Waypoint((x_end, y0, fz + 0.02), pitch=-0.03, speed_mps=0.03),
         Waypoint((x_end - 0.01, y0, fz + 0.07), pitch=-0.03, speed_mps=0.04, dwell_s=0.6),
@@ -113,9 +113,11 @@ def spoon_waypoints(
     z = bz - PRESS_M
     return [
         Waypoint((x0, y0, bz + 0.012), speed_mps=0.08),
-        Waypoint((x0, y0, z), speed_mps=0.015, dwell_s=0.2),
-        Waypoint((x0 + 0.035, y0, z + 0.001), pitch=-0.45, speed_mps=0.025, pitch_speed_rps=0.35),
-        Waypoint((x0 + 0.035, y0, task.rim_z + 0.05), pitch=-0.45, speed_mps=0.05, dwell_s=0.6),
+        Waypoint((x0, y0, z), speed_mps=0.01, dwell_s=0.2),
+        # The scoop: tilt about the tip while it stays on the bottom, then drag along it.
+        Waypoint((x0 + 0.005, y0, z), pitch=-0.45, speed_mps=0.01, pitch_speed_rps=0.35),
+        Waypoint((x0 + 0.04, y0, z), pitch=-0.45, speed_mps=0.025),
+        Waypoint((x0 + 0.04, y0, task.rim_z + 0.05), pitch=-0.45, speed_mps=0.05, dwell_s=0.6),
     ]
 
 

@@ -15,9 +15,9 @@ from client.kinematics import JOINT_LOWER, JOINT_UPPER, PANDA_DH, PANDA_FLANGE_D
 # Joint position servo: stiffness (N m / rad), damping (N m s / rad), rotor armature (kg m^2).
 # Soft enough that pressing the tool 5 mm into a surface gives tens of newtons, not thousands,
 # stiff enough that free-space tracking lags by well under a millimetre at demo speeds.
-JOINT_KP = (2500.0, 2500.0, 2500.0, 2500.0, 900.0, 900.0, 600.0)
-JOINT_DAMPING = (120.0, 120.0, 120.0, 120.0, 40.0, 40.0, 25.0)
-JOINT_ARMATURE = (0.3, 0.3, 0.3, 0.3, 0.1, 0.1, 0.1)
+JOINT_KP = (2500.0, 2500.0, 2500.0, 2500.0, 2500.0, 2500.0, 2500.0)
+JOINT_DAMPING = (120.0, 120.0, 120.0, 120.0, 80.0, 80.0, 80.0)
+JOINT_ARMATURE = (0.3, 0.3, 0.3, 0.3, 0.2, 0.2, 0.2)
 LINK_MASS = (4.0, 4.0, 3.0, 3.0, 2.5, 1.5, 0.5)
 
 # Flange -> tool mount: rotated -45 deg about the flange z axis, so that at the nominal pose the
@@ -130,6 +130,7 @@ def scene_xml(
     tool_xml: str,
     world_xml: str,
     assets_xml: str = "",
+    contact_xml: str = "",
     camera_pos=(0.6, -1.0, 0.3),
     camera_target=(0.55, 0.0, 0.1),
     camera_fovy: float = 45.0,
@@ -156,5 +157,6 @@ def scene_xml(
 {panda_body_xml(tool_xml, link_rgba)}
 {world_xml}
 </worldbody>
+<contact>{contact_xml}</contact>
 {panda_actuator_xml()}
 </mujoco>"""

@@ -29,6 +29,9 @@ from client.sim.mjcf import _fmt, scene_xml, tool_transform
 from client.sim.sim import Simulation
 
 SETTINGS = ("train", "test")
+# Stiff contacts for the small objects: MuJoCo's default soft contact lets a light object be
+# squeezed millimetres deep by the (much heavier) arm, and a thin blade then slices into it.
+HARD = 'solref="0.004 1" solimp="0.95 0.99 0.0005"'
 CONTROL_RATE_HZ = 30.0
 
 
@@ -136,9 +139,12 @@ class Task:
     name = "task"
     max_duration_s = 12.0
     force_limit_n = 60.0  # pressing harder than this breaks the episode (success = False)
-    camera_pos = (0.62, -1.05, 0.16)
-    camera_target = (0.5, 0.0, 0.1)
-    camera_fovy = 42.0
+    # Low and to the side: the pan's front wall and the bowl's rim hide everything below about
+    # 11 cm at the task (the floor, the blade, the pancake, the bowl bottom), as a real
+    # third-person camera does; the arm and the tool's upper part stay in view.
+    camera_pos = (0.42, -1.5, 0.3)
+    camera_target = (0.42, 0.0, 0.22)
+    camera_fovy = 45.0
 
     def __init__(
         self,
@@ -200,6 +206,7 @@ class Task:
             tool_xml=self._tool_xml(self.visuals),
             world_xml=common + "\n" + self._world_xml(self.visuals),
             assets_xml=assets,
+            contact_xml=self._contact_xml(),
             lights_xml=lights,
             camera_pos=self.camera_pos,
             camera_target=self.camera_target,
@@ -227,6 +234,9 @@ class Task:
 
     def _on_reset(self) -> None:
         pass
+
+    def _contact_xml(self) -> str:
+        return ""
 
     def done(self) -> bool:
         return self.sim is not None and self.sim.time >= self.max_duration_s
@@ -268,24 +278,24 @@ class SpatulaTask(Task):
     """Slide the spatula under the pancake on a pan floor of hidden height, then lift it."""
 
     name = "spatula"
-    max_duration_s = 11.0
-    force_limit_n = 60.0
+    max_duration_s = 12.0
+    force_limit_n = 120.0
     center = (0.55, 0.0)
     wall_top = 0.125
     inner_x = (-0.24, 0.14)  # relative to center
     inner_y = 0.11
-    blade_half = (0.05, 0.04, 0.001)
+    blade_half = (0.05, 0.04, 0.0015)
     edge_half = 0.0025  # half height of the pancake's rounded foot (its bottom edge)
     stop_gap = 0.002
-    stop_half_height = 0.015
+    stop_half_height = 0.02
     handle_len = 0.2
-    tcp_in_tool = (0.1, 0.0, 0.2 + 2 * 0.001)  # front edge of the blade, bottom face
+    tcp_in_tool = (0.1, 0.0, 0.2 + 2 * 0.0015)  # front edge of the blade, bottom face
 
     def _sample_hidden(self, rng: np.random.Generator) -> dict:
         return {
             "floor_z": float(0.03 + rng.uniform(0.0, 0.04)),
             "pancake_radius": float(rng.uniform(0.035, 0.042)),
-            "pancake_half_height": float(rng.uniform(0.003, 0.005)),
+            "pancake_half_height": float(rng.uniform(0.008, 0.012)),
             "pancake_dx": float(rng.uniform(-0.01, 0.01)),
             "pancake_dy": float(rng.uniform(-0.015, 0.015)),
         }
@@ -316,7 +326,7 @@ class SpatulaTask(Task):
                 f'<geom name="{name}" type="box" size="{sx:.4f} {sy:.4f} {wt / 2:.4f}" '
                 f'pos="{px:.4f} {py:.4f} {wt / 2:.4f}" rgba="{cont}"/>'
             )
-        # The pancake: a flat cylinder on a rounded foot (its bottom edge). A blade that is on
+        # The pancake: a flat slab on a rounded foot (its bottom edge). A blade that is on
         # the floor meets the rounded edge and wedges under; a blade a few millimetres high hits
         # the vertical side and only pushes it against the stop.
         r, c, e = hd["pancake_radius"], hd["pancake_half_height"], self.edge_half
@@ -326,9 +336,10 @@ class SpatulaTask(Task):
             f'<body name="pancake" pos="{px:.5f} {py:.5f} {fz + e + 0.0003:.5f}">'
             f'<freejoint name="pancake_free"/>'
             f'<geom name="pancake_foot" type="ellipsoid" size="{r:.4f} {r:.4f} {e:.4f}" '
-            f'mass="0.03" rgba="{rgba}" friction="1.0 0.005 0.0001" condim="4"/>'
-            f'<geom name="pancake" type="cylinder" size="{r:.4f} {c:.4f}" pos="0 0 {e + c:.4f}" '
-            f'mass="0.05" rgba="{rgba}" friction="1.0 0.005 0.0001" condim="4"/>'
+            f'mass="0.08" rgba="{rgba}" friction="1.0 0.005 0.0001" condim="4" {HARD}/>'
+            f'<geom name="pancake" type="box" size="{0.8 * r:.4f} {0.8 * r:.4f} {c:.4f}" '
+            f'pos="0 0 {e + c:.4f}" '
+            f'mass="0.17" rgba="{rgba}" friction="1.0 0.005 0.0001" condim="4" {HARD}/>'
             f"</body>"
         )
         # The stop: a bar taller than the pancake just beyond it, so it cannot be shoved across
@@ -337,7 +348,7 @@ class SpatulaTask(Task):
         parts.append(
             f'<geom name="stop" type="box" size="0.004 0.06 {self.stop_half_height:.4f}" '
             f'pos="{sx:.4f} {py:.4f} {fz + self.stop_half_height:.4f}" rgba="{cont}" '
-            f'friction="0.15 0.005 0.0001" priority="1"/>'
+            f'friction="0.15 0.005 0.0001" priority="1" {HARD}/>'
         )
         return "\n".join(parts)
 
@@ -354,6 +365,11 @@ class SpatulaTask(Task):
             f'rgba="{rgba}" friction="0.1 0.005 0.0001" priority="1"/>'
             f'<geom name="blade" type="box" size="{bx} {by} {bz}" pos="{bx} 0 {L + bz:.4f}" '
             f'rgba="0.75 0.75 0.78 1" friction="0.1 0.005 0.0001" priority="1" condim="4"/>'
+            # The leading edge as a capsule: a thin box's edge pushed into a slab resolves the
+            # overlap through its thickness (it slices in); a capsule pushes the slab.
+            f'<geom name="edge" type="capsule" fromto="{2 * bx} {-by} {L + bz:.4f} {2 * bx} {by} '
+            f'{L + bz:.4f}" size="{bz}" rgba="0.75 0.75 0.78 1" friction="0.1 0.005 0.0001" '
+            f'priority="1" condim="4"/>'
         )
 
     def start_pose(self) -> np.ndarray:
@@ -374,12 +390,12 @@ class SpatulaTask(Task):
         """The pancake rests on the blade: touching it, not touching the floor."""
         m, d = self.sim.model, self.sim.data
         pan = {m.geom("pancake").id, m.geom("pancake_foot").id}
-        blade = m.geom("blade").id
+        blade = {m.geom("blade").id, m.geom("edge").id}
         ground = {m.geom("floor").id, m.geom("stop").id}
         touching_blade = touching_floor = False
         for i in range(d.ncon):
             g = {int(d.contact[i].geom1), int(d.contact[i].geom2)}
-            if g & pan and blade in g:
+            if g & pan and g & blade:
                 touching_blade = True
             if g & pan and g & ground:
                 touching_floor = True

@@ -107,7 +107,9 @@ def r3m_vision_state(ckpt: Any, where: str = "R3M checkpoint") -> dict[str, torc
         else:
             unexpected.append(k)
     if unexpected:
-        raise CheckpointError(f"{where}: unexpected keys outside {R3M_PREFIX!r}: {_list(unexpected)}")
+        raise CheckpointError(
+            f"{where}: unexpected keys outside {R3M_PREFIX!r}: {_list(unexpected)}"
+        )
     if not out:
         raise CheckpointError(f"{where}: no keys start with {R3M_PREFIX!r}")
     return out

@@ -14,7 +14,7 @@ from typing import Any
 
 from ht_service.imaging import ImageSpec
 
-__all__ = ["VARIANTS", "ModelConfig", "TrainConfig", "ByolConfig"]
+__all__ = ["VARIANTS", "ByolConfig", "ModelConfig", "TrainConfig"]
 
 VARIANTS = ("avid", "scratch", "vision_only", "byola", "frozen_audio", "mlp_fusion")
 
@@ -276,7 +276,7 @@ class ByolConfig:
     running_norm_epochs: int = 10  # running normalisation is updated for this many epochs
     log_eps: float = 1.1920928955078125e-07  # float32 eps, as BYOL-A's log(x + eps)
     frontend_preset: str = "byola16k"
-    windows_per_step: int = 1  # one window per control step of every episode
+    window_stride: int = 1  # one window every this many control steps of every episode
     num_threads: int | None = None
 
     @classmethod

@@ -153,7 +153,9 @@ async def _parse_multipart(
                 raise InputError("frame_shape", f"must be [H, W, 3], got {frame_shape!r}")
             h, w, _ = frame_shape
             if len(data) != h * w * 3:
-                raise InputError(f"frame{i}", f"has {len(data)} bytes, [{h}, {w}, 3] needs {h * w * 3}")
+                raise InputError(
+                    f"frame{i}", f"has {len(data)} bytes, [{h}, {w}, 3] needs {h * w * 3}"
+                )
             arr = np.frombuffer(data, np.uint8).reshape(h, w, 3)
             frames.append(decode_image(arr, max_pixels, f"frame{i}"))
         else:

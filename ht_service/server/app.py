@@ -72,7 +72,9 @@ class ServiceState:
     def _remote_without_token(self, scope: dict[str, Any]) -> bool:
         if self._token is not None or self.settings.allow_remote:
             return False
-        return not (_is_loopback_addr(scope.get("server")) and _is_loopback_addr(scope.get("client")))
+        return not (
+            _is_loopback_addr(scope.get("server")) and _is_loopback_addr(scope.get("client"))
+        )
 
     def http_auth(self, request: Request) -> None:
         """Dependency for every endpoint but /healthz."""
@@ -295,4 +297,3 @@ _KNOWN_PATHS = {
     "/v1/score",
     "/v1/score/{job}",
 }
-

@@ -70,7 +70,9 @@ class StreamSession:
         self._first_frame: FrameEntry | None = None
         self._seq = itertools.count()
         offsets = policy.frame_offsets
-        self.retention_s = (max(abs(o) for o in offsets) + 8) / hello.camera_rate_hz
+        self.retention_s = (max(abs(o) for o in offsets) + 8) / min(
+            hello.camera_rate_hz, policy.camera_rate_hz
+        )
         self.frontend: Any = None
         if policy.uses_audio:
             from ht_service.frontend import StreamingFrontend
@@ -149,7 +151,9 @@ class StreamSession:
             with Image.open(io.BytesIO(raw)) as im:
                 w, h = im.size
         except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
-            raise InputError("jpeg", f"is not a decodable image ({len(raw)} bytes): {exc}") from None
+            raise InputError(
+                "jpeg", f"is not a decodable image ({len(raw)} bytes): {exc}"
+            ) from None
         if w * h > self.max_pixels:
             raise InputError("jpeg", f"{w}x{h} exceeds {self.max_pixels} pixels", 413)
 
@@ -237,8 +241,9 @@ class StreamSession:
         with self._lock:
             frames = list(self.frames)
         times = [f.t for f in frames]
+        # offsets are frames at the bundle's frame rate (as in training), not the camera's
         idx = select_frame_indices(
-            times, observation_time, self.policy.frame_offsets, self.hello.camera_rate_hz
+            times, observation_time, self.policy.frame_offsets, self.policy.camera_rate_hz
         )
         chosen = [frames[i] for i in idx]
         unique = list({id(f): f for f in chosen}.values())

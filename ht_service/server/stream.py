@@ -73,9 +73,7 @@ def parse_hello(msg: dict[str, Any], policy_default_h: int, horizon: int) -> Hel
     """Validate a ``hello`` message (raises InputError; 422 = values out of range)."""
     proto = msg.get("protocol")
     if proto != PROTOCOL_VERSION:
-        raise InputError(
-            "protocol", f"version {proto!r} is not supported (server speaks 1)", 422
-        )
+        raise InputError("protocol", f"version {proto!r} is not supported (server speaks 1)", 422)
     channels = req_int(msg, "audio_channels", 1, 16)
     rate = req_int(msg, "audio_rate_hz", 8000, 192000)
     dtype = check_dtype(msg.get("audio_dtype"))
@@ -163,7 +161,9 @@ class StreamHandler:
             raise _Disconnected()
         data = message.get("bytes")
         if data is None:
-            raise SessionClose(1003, "text frames are not part of the protocol; send binary msgpack")
+            raise SessionClose(
+                1003, "text frames are not part of the protocol; send binary msgpack"
+            )
         limit = self.settings.max_message_bytes
         if len(data) > limit:
             raise SessionClose(1009, f"message of {len(data)} bytes exceeds the limit of {limit}")
@@ -366,10 +366,17 @@ class StreamHandler:
         while req is not None:
             started = time.perf_counter()
             try:
-                res = await self.state.pool.run(req.kind, self.session.compute, req.observation_time)
+                res = await self.state.pool.run(
+                    req.kind, self.session.compute, req.observation_time
+                )
             except PoolBusy as exc:
                 await self._send(
-                    {"type": "error", "code": "busy", "message": str(exc), "request_id": req.request_id}
+                    {
+                        "type": "error",
+                        "code": "busy",
+                        "message": str(exc),
+                        "request_id": req.request_id,
+                    }
                 )
             except InputError as exc:
                 self._fail(SessionClose(4400, str(exc)))
@@ -430,4 +437,3 @@ def _log_task_error(task: asyncio.Future[Any]) -> None:
     exc = task.exception()
     if exc is not None and not isinstance(exc, (SessionClose, _Disconnected)):
         log.error("stream task failed: %r", exc)
-

@@ -89,7 +89,9 @@ mod tests {
         let mut seed = 7u64;
         for b in 0..600u64 {
             let n = (b * 1067) as f64;
-            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             let jitter = ((seed >> 33) as f64 / (1u64 << 31) as f64 - 0.5) * 1e-4;
             c.add(n, t0 + n / true_rate + jitter);
         }

@@ -122,7 +122,9 @@ pub fn downmix(
         return Err(DspError::value("channels=0: need at least one channel"));
     }
     if samples.is_empty() {
-        return Err(DspError::value("block is empty: it must hold at least one frame"));
+        return Err(DspError::value(
+            "block is empty: it must hold at least one frame",
+        ));
     }
     if samples.len() % channels != 0 {
         return Err(DspError::value(format!(
@@ -193,11 +195,24 @@ mod tests {
     fn rejects_bad_blocks() {
         let used = validate_mask(2, None).unwrap();
         let mut out = vec![1.0];
-        let e = downmix(Samples::F32(&[0.0, f32::NAN]), 2, &used, Decoding::default(), &mut out);
+        let e = downmix(
+            Samples::F32(&[0.0, f32::NAN]),
+            2,
+            &used,
+            Decoding::default(),
+            &mut out,
+        );
         assert!(e.unwrap_err().message.contains("non-finite"));
         assert_eq!(out, vec![1.0]);
         assert!(downmix(Samples::F32(&[]), 2, &used, Decoding::default(), &mut out).is_err());
-        assert!(downmix(Samples::F32(&[0.0; 3]), 2, &used, Decoding::default(), &mut out).is_err());
+        assert!(downmix(
+            Samples::F32(&[0.0; 3]),
+            2,
+            &used,
+            Decoding::default(),
+            &mut out
+        )
+        .is_err());
         assert!(validate_mask(2, Some(&[false, false])).is_err());
         assert!(validate_mask(2, Some(&[true])).is_err());
     }

@@ -98,23 +98,35 @@ pub fn batch(
         let groups = kernel.groups_complete(max_end);
         let body = &mut model[lead as usize..(lead + groups * kernel.new as i64) as usize];
         let pad_start = -(kernel.width as i64);
-        par_rows(body, kernel.new * 256, threads, || (), |_, first, rows| {
-            let k0 = (first * 256) as i64;
-            let k1 = k0 + (rows.len() / kernel.new) as i64;
-            kernel.compute_groups(&padded, pad_start, k0, k1, rows);
-        });
+        par_rows(
+            body,
+            kernel.new * 256,
+            threads,
+            || (),
+            |_, first, rows| {
+                let k0 = (first * 256) as i64;
+                let k1 = k0 + (rows.len() / kernel.new) as i64;
+                kernel.compute_groups(&padded, pad_start, k0, k1, rows);
+            },
+        );
     }
     let cfg = &engine.cfg;
     let row = t * f;
     if cfg.center {
         let w = cfg.window_samples as i64;
-        par_rows(out, row, threads, || engine.worker(), |wk, first, rows| {
-            for (j, dst) in rows.chunks_exact_mut(row).enumerate() {
-                let m = kernel.outputs_complete(ends[first + j]);
-                let a = (lead + m - w) as usize;
-                engine.centred_window(wk, &model[a..a + w as usize], dst);
-            }
-        });
+        par_rows(
+            out,
+            row,
+            threads,
+            || engine.worker(),
+            |wk, first, rows| {
+                for (j, dst) in rows.chunks_exact_mut(row).enumerate() {
+                    let m = kernel.outputs_complete(ends[first + j]);
+                    let a = (lead + m - w) as usize;
+                    engine.centred_window(wk, &model[a..a + w as usize], dst);
+                }
+            },
+        );
         return Ok(());
     }
     // Frames on the absolute grid: compute each needed frame once, then assemble windows.
@@ -132,23 +144,35 @@ pub fn batch(
         needed[a..a + t].iter_mut().for_each(|x| *x = true);
     }
     let mut frames = vec![0.0f32; n_frames * f];
-    par_rows(&mut frames, f, threads, || engine.worker(), |wk, first, rows| {
-        for (j, dst) in rows.chunks_exact_mut(f).enumerate() {
-            let idx = first + j;
-            if needed[idx] {
-                let fr = lo + idx as i64;
-                let a = (lead + fr * hop) as usize;
-                engine.frame(wk, &model[a..a + cfg.n_fft], dst);
+    par_rows(
+        &mut frames,
+        f,
+        threads,
+        || engine.worker(),
+        |wk, first, rows| {
+            for (j, dst) in rows.chunks_exact_mut(f).enumerate() {
+                let idx = first + j;
+                if needed[idx] {
+                    let fr = lo + idx as i64;
+                    let a = (lead + fr * hop) as usize;
+                    engine.frame(wk, &model[a..a + cfg.n_fft], dst);
+                }
             }
-        }
-    });
-    par_rows(out, row, threads, || (), |_, first, rows| {
-        for (j, dst) in rows.chunks_exact_mut(row).enumerate() {
-            let a = (lasts[first + j] - t as i64 + 1 - lo) as usize;
-            dst.copy_from_slice(&frames[a * f..(a + t) * f]);
-            engine.finalize(dst);
-        }
-    });
+        },
+    );
+    par_rows(
+        out,
+        row,
+        threads,
+        || (),
+        |_, first, rows| {
+            for (j, dst) in rows.chunks_exact_mut(row).enumerate() {
+                let a = (lasts[first + j] - t as i64 + 1 - lo) as usize;
+                dst.copy_from_slice(&frames[a * f..(a + t) * f]);
+                engine.finalize(dst);
+            }
+        },
+    );
     Ok(())
 }
 
@@ -278,7 +302,13 @@ impl Stream {
         capture_time: Option<f64>,
     ) -> Result<()> {
         self.mono.clear();
-        downmix(block, self.channels, &self.used, self.decoding, &mut self.mono)?;
+        downmix(
+            block,
+            self.channels,
+            &self.used,
+            self.decoding,
+            &mut self.mono,
+        )?;
         let expected = self.next_sample_index();
         let mut gap = 0i64;
         if let Some(fi) = first_sample_index {
@@ -472,8 +502,14 @@ mod tests {
         let mut s = 12345u64;
         (0..n * channels)
             .map(|i| {
-                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                let env = if (i / channels) % 3000 < 1500 { 1.0 } else { 0.05 };
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let env = if (i / channels) % 3000 < 1500 {
+                    1.0
+                } else {
+                    0.05
+                };
                 (((s >> 40) as f64 / (1u64 << 24) as f64 - 0.5) * 20000.0 * env) as i16
             })
             .collect()
@@ -538,10 +574,19 @@ mod tests {
         let engine = Arc::new(Engine::new(cfg(false)).unwrap());
         let kernel = Arc::new(ResampleKernel::new(48000, 16000, 6, 0.99).unwrap());
         let x = noise(4000, 1);
-        let mut st = Stream::new(engine.clone(), kernel.clone(), 1, 48000, None, Decoding::default())
+        let mut st = Stream::new(
+            engine.clone(),
+            kernel.clone(),
+            1,
+            48000,
+            None,
+            Decoding::default(),
+        )
+        .unwrap();
+        st.push(Samples::I16(&x[..2000]), Some(0), Some(0.0))
             .unwrap();
-        st.push(Samples::I16(&x[..2000]), Some(0), Some(0.0)).unwrap();
-        st.push(Samples::I16(&x[2000..]), Some(200_000), Some(4.0)).unwrap();
+        st.push(Samples::I16(&x[2000..]), Some(200_000), Some(4.0))
+            .unwrap();
         let (t, f) = (engine.cfg.n_frames, engine.n_bins());
         let mut out = vec![0.0f32; t * f];
         let info = st.window(&mut out);
@@ -549,14 +594,30 @@ mod tests {
         filled.resize(200_000, 0);
         filled.extend_from_slice(&x[2000..]);
         let mut want = vec![0.0f32; t * f];
-        batch(&engine, &kernel, Samples::I16(&filled), 1, None, Decoding::default(),
-              &[filled.len() as i64], 1, &mut want).unwrap();
+        batch(
+            &engine,
+            &kernel,
+            Samples::I16(&filled),
+            1,
+            None,
+            Decoding::default(),
+            &[filled.len() as i64],
+            1,
+            &mut want,
+        )
+        .unwrap();
         assert_eq!(out, want);
         assert_eq!(info.end_sample, 202_000);
-        assert!(info.real_fraction < 0.46 && info.real_fraction > 0.4, "{}", info.real_fraction);
+        assert!(
+            info.real_fraction < 0.46 && info.real_fraction > 0.4,
+            "{}",
+            info.real_fraction
+        );
         assert_eq!(st.total_gap_samples(), 198_000);
         // Rejected blocks leave the state unchanged.
-        assert!(st.push(Samples::I16(&x[..10]), Some(201_999), None).is_err());
+        assert!(st
+            .push(Samples::I16(&x[..10]), Some(201_999), None)
+            .is_err());
         assert!(st.push(Samples::I16(&x[..10]), None, Some(3.0)).is_err());
         assert!(st.push(Samples::I16(&[]), None, None).is_err());
         let info2 = st.window(&mut out);
@@ -570,8 +631,18 @@ mod tests {
         let kernel = ResampleKernel::new(16000, 16000, 6, 0.99).unwrap();
         let x = vec![0.0f32; 100];
         let mut out = vec![0.0; 20 * 24];
-        let e = batch(&engine, &kernel, Samples::F32(&x), 1, None, Decoding::default(), &[101],
-                      1, &mut out).unwrap_err();
+        let e = batch(
+            &engine,
+            &kernel,
+            Samples::F32(&x),
+            1,
+            None,
+            Decoding::default(),
+            &[101],
+            1,
+            &mut out,
+        )
+        .unwrap_err();
         assert!(e.message.contains("end_samples[0]=101"));
     }
 }

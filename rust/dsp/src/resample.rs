@@ -47,7 +47,9 @@ impl ResampleKernel {
             return Err(DspError::value("lowpass_filter_width=0: must be positive"));
         }
         if !(rolloff > 0.0 && rolloff <= 1.0) {
-            return Err(DspError::value(format!("rolloff={rolloff}: must be in (0, 1]")));
+            return Err(DspError::value(format!(
+                "rolloff={rolloff}: must be in (0, 1]"
+            )));
         }
         let g = gcd(from_hz as u64, to_hz as u64);
         let orig = (from_hz as u64 / g) as usize;
@@ -120,45 +122,68 @@ impl ResampleKernel {
 
     /// Computes groups `k0..k1` into `out` (len (k1-k0)*new). `x` holds inputs starting at
     /// absolute index `x_start`; it must cover every input the groups read.
+    ///
+    /// Each output is accumulated from 0 over the taps in ascending order, whatever the chunking,
+    /// so batch and streaming results are bit-identical; the loop runs across outputs (on the
+    /// input split into its `orig` polyphase components), which vectorises.
     pub fn compute_groups(&self, x: &[f32], x_start: i64, k0: i64, k1: i64, out: &mut [f32]) {
         if self.is_identity() {
             let off = (k0 - x_start) as usize;
             out.copy_from_slice(&x[off..off + (k1 - k0) as usize]);
             return;
         }
-        let mut o = 0;
-        for k in k0..k1 {
-            let off = (k * self.orig as i64 - self.width as i64 - x_start) as usize;
-            let seg = &x[off..off + self.taps];
-            for p in 0..self.new {
-                let h = &self.coeffs[p * self.taps..(p + 1) * self.taps];
-                out[o] = dot(seg, h);
-                o += 1;
+        const CHUNK: i64 = 2048;
+        let (orig, new, taps) = (self.orig, self.new, self.taps);
+        let q_max = (taps - 1) / orig;
+        let mut comps: Vec<Vec<f32>> = vec![Vec::new(); orig];
+        let mut acc: Vec<f32> = Vec::new();
+        let mut k = k0;
+        while k < k1 {
+            let ng = (k1 - k).min(CHUNK) as usize;
+            let base = (k * orig as i64 - self.width as i64 - x_start) as usize;
+            let clen = ng + q_max + 1;
+            for (r, comp) in comps.iter_mut().enumerate() {
+                comp.clear();
+                comp.extend((0..clen).map(|i| x.get(base + i * orig + r).copied().unwrap_or(0.0)));
             }
+            let off = (k - k0) as usize * new;
+            let dst = &mut out[off..off + ng * new];
+            for p in 0..new {
+                acc.clear();
+                acc.resize(ng, 0.0);
+                let h = &self.coeffs[p * taps..(p + 1) * taps];
+                // Blocks of 16 outputs stay in registers across all taps.
+                let mut i0 = 0;
+                while i0 + 16 <= ng {
+                    let mut a = [0.0f32; 16];
+                    for (j, &hj) in h.iter().enumerate() {
+                        let q = j / orig + i0;
+                        let c = &comps[j % orig][q..q + 16];
+                        for l in 0..16 {
+                            a[l] += hj * c[l];
+                        }
+                    }
+                    acc[i0..i0 + 16].copy_from_slice(&a);
+                    i0 += 16;
+                }
+                for (i, slot) in acc.iter_mut().enumerate().skip(i0) {
+                    let mut a = 0.0f32;
+                    for (j, &hj) in h.iter().enumerate() {
+                        a += hj * comps[j % orig][j / orig + i];
+                    }
+                    *slot = a;
+                }
+                if new == 1 {
+                    dst.copy_from_slice(&acc);
+                } else {
+                    for (i, &a) in acc.iter().enumerate() {
+                        dst[i * new + p] = a;
+                    }
+                }
+            }
+            k += ng as i64;
         }
     }
-}
-
-/// A dot product with a fixed summation order (eight partial sums), so that the batch and the
-/// streaming paths give identical bits and the compiler can vectorise it.
-#[inline]
-pub fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let n = a.len().min(b.len());
-    let (a, b) = (&a[..n], &b[..n]);
-    let mut acc = [0.0f32; 8];
-    let chunks = n / 8;
-    for c in 0..chunks {
-        let aa = &a[c * 8..c * 8 + 8];
-        let bb = &b[c * 8..c * 8 + 8];
-        for i in 0..8 {
-            acc[i] += aa[i] * bb[i];
-        }
-    }
-    let mut tail = 0.0f32;
-    for i in chunks * 8..n {
-        tail += a[i] * b[i];
-    }
-    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
 }
 
 /// Streaming state: the input history the next group needs.
@@ -198,7 +223,13 @@ impl Resampler {
         if k1 > self.next_group {
             let start = out.len();
             out.resize(start + ((k1 - self.next_group) as usize) * kernel.new, 0.0);
-            kernel.compute_groups(&self.hist, self.hist_start, self.next_group, k1, &mut out[start..]);
+            kernel.compute_groups(
+                &self.hist,
+                self.hist_start,
+                self.next_group,
+                k1,
+                &mut out[start..],
+            );
             self.next_group = k1;
         }
         let keep_from = self.next_group * kernel.orig as i64 - kernel.width as i64;
@@ -207,6 +238,21 @@ impl Resampler {
             self.hist.drain(..drop.min(self.hist.len()));
             self.hist_start += drop as i64;
         }
+    }
+
+    /// Ends the signal: pads zeros on the right like torchaudio and pushes the outputs still
+    /// missing, so that everything pushed in total equals `resample_full` of the whole input.
+    /// The resampler is reset afterwards.
+    pub fn finish(&mut self, kernel: &ResampleKernel, out: &mut Vec<f32>) {
+        let n = self.n_in;
+        let target = (n as usize * kernel.new).div_ceil(kernel.orig) as i64;
+        let done = self.next_group * kernel.new as i64;
+        if !kernel.is_identity() && target > done {
+            let start = out.len();
+            self.push(kernel, &vec![0.0; kernel.width + kernel.orig], out);
+            out.truncate(start + (target - done) as usize);
+        }
+        *self = Resampler::new(kernel);
     }
 
     /// Jumps `n` input samples ahead as if they were zeros whose outputs are not needed: the
@@ -220,7 +266,8 @@ impl Resampler {
         self.next_group = kernel.groups_complete(self.n_in);
         self.hist_start = self.next_group * kernel.orig as i64 - kernel.width as i64;
         self.hist.clear();
-        self.hist.resize((self.n_in - self.hist_start).max(0) as usize, 0.0);
+        self.hist
+            .resize((self.n_in - self.hist_start).max(0) as usize, 0.0);
     }
 }
 
@@ -262,14 +309,21 @@ mod tests {
         assert_eq!((k.orig, k.new, k.width), (4, 3, 9));
         let k = ResampleKernel::new(48000, 16000, 6, 0.99).unwrap();
         assert_eq!((k.orig, k.new, k.width), (3, 1, 19));
-        assert!(ResampleKernel::new(16000, 16000, 6, 0.99).unwrap().is_identity());
+        assert!(ResampleKernel::new(16000, 16000, 6, 0.99)
+            .unwrap()
+            .is_identity());
         assert!(ResampleKernel::new(0, 16000, 6, 0.99).is_err());
         assert!(ResampleKernel::new(44101, 16001, 6, 0.99).is_err());
     }
 
     #[test]
     fn streaming_is_a_prefix_of_one_shot() {
-        for (a, b) in [(32000, 16000), (32000, 24000), (48000, 16000), (16000, 16000)] {
+        for (a, b) in [
+            (32000, 16000),
+            (32000, 24000),
+            (48000, 16000),
+            (16000, 16000),
+        ] {
             let k = ResampleKernel::new(a, b, 6, 0.99).unwrap();
             let x = signal(5003);
             let full = resample_full(&k, &x);
@@ -287,6 +341,8 @@ mod tests {
             }
             assert_eq!(out.len() as i64, k.outputs_complete(5003));
             assert_eq!(&full[..out.len()], &out[..]);
+            r.finish(&k, &mut out);
+            assert_eq!(full, out);
         }
     }
 

@@ -192,12 +192,17 @@ impl SpecConfig {
             }
             for s in std {
                 if !(s.is_finite() && s + self.norm_eps > 0.0) {
-                    return v(format!("norm_std holds {s}: each std + norm_eps must be > 0"));
+                    return v(format!(
+                        "norm_std holds {s}: each std + norm_eps must be > 0"
+                    ));
                 }
             }
         }
         if !(self.norm_eps.is_finite() && self.norm_eps >= 0.0) {
-            return v(format!("norm_eps={}: must be finite and >= 0", self.norm_eps));
+            return v(format!(
+                "norm_eps={}: must be finite and >= 0",
+                self.norm_eps
+            ));
         }
         Ok(())
     }
@@ -237,12 +242,36 @@ fn mel_to_hz(m: f64, scale: MelScale) -> f64 {
     }
 }
 
+/// Natural log, accurate to ~1e-13 relative for normal positive inputs and much faster than
+/// libm's (the exponent split off, then the atanh series on the mantissa in [0.707, 1.414)).
+#[inline]
+pub fn fast_ln(x: f64) -> f64 {
+    if !(x >= f64::MIN_POSITIVE && x < f64::INFINITY) {
+        return x.ln();
+    }
+    let bits = x.to_bits();
+    let mut e = ((bits >> 52) & 0x7ff) as i64 - 1023;
+    let mut m = f64::from_bits((bits & 0x000f_ffff_ffff_ffff) | 0x3ff0_0000_0000_0000);
+    if m > std::f64::consts::SQRT_2 {
+        m *= 0.5;
+        e += 1;
+    }
+    let s = (m - 1.0) / (m + 1.0);
+    let s2 = s * s;
+    let p = 1.0
+        + s2 * (1.0 / 3.0
+            + s2 * (1.0 / 5.0
+                + s2 * (1.0 / 7.0
+                    + s2 * (1.0 / 9.0 + s2 * (1.0 / 11.0 + s2 * (1.0 / 13.0 + s2 / 15.0))))));
+    e as f64 * std::f64::consts::LN_2 + 2.0 * s * p
+}
+
 /// A sparse (banded) matrix: each output band is a contiguous run of weighted FFT bins.
 #[derive(Debug, Clone)]
 pub struct SparseBank {
     /// (first bin, offset into `weights`, number of weights) per band.
     pub bands: Vec<(usize, usize, usize)>,
-    pub weights: Vec<f32>,
+    pub weights: Vec<f64>,
 }
 
 impl SparseBank {
@@ -273,12 +302,13 @@ impl SparseBank {
                 for i in 0..*n_mels {
                     let (lo, c, hi) = (pts[i], pts[i + 1], pts[i + 2]);
                     let enorm = if *slaney_norm { 2.0 / (hi - lo) } else { 1.0 };
-                    let row: Vec<f32> = freqs
+                    let row: Vec<f64> = freqs
                         .iter()
                         .map(|&f| {
                             let lower = (f - lo) / (c - lo);
                             let upper = (hi - f) / (hi - c);
-                            (lower.min(upper).max(0.0) * enorm) as f32
+                            // librosa stores the weights as float32.
+                            (lower.min(upper).max(0.0) * enorm) as f32 as f64
                         })
                         .collect();
                     let first = row.iter().position(|&w| w != 0.0);
@@ -305,11 +335,11 @@ impl SparseBank {
     }
 
     #[inline]
-    fn apply(&self, power: &[f32], out: &mut [f32]) {
+    fn apply(&self, power: &[f64], out: &mut [f64]) {
         for (o, &(start, off, len)) in out.iter_mut().zip(&self.bands) {
             let p = &power[start..start + len];
             let w = &self.weights[off..off + len];
-            let mut acc = 0.0f32;
+            let mut acc = 0.0f64;
             for i in 0..len {
                 acc += p[i] * w[i];
             }
@@ -321,20 +351,21 @@ impl SparseBank {
 /// The precomputed parts of a config: window, FFT plan, filterbank. Shared between threads.
 pub struct Engine {
     pub cfg: SpecConfig,
-    window: Vec<f32>,
-    fft: Arc<dyn RealToComplex<f32>>,
+    window: Vec<f64>,
+    fft: Arc<dyn RealToComplex<f64>>,
     pub bank: SparseBank,
-    db_offset: f32,
+    db_offset: f64,
     norm_mean: Vec<f32>,
     norm_denom: Vec<f32>,
 }
 
 /// Per-thread scratch space for one frame.
 pub struct Worker {
-    buf: Vec<f32>,
-    spec: Vec<Complex<f32>>,
-    scratch: Vec<Complex<f32>>,
-    power: Vec<f32>,
+    buf: Vec<f64>,
+    spec: Vec<Complex<f64>>,
+    scratch: Vec<Complex<f64>>,
+    power: Vec<f64>,
+    bands: Vec<f64>,
     padded: Vec<f32>,
 }
 
@@ -347,18 +378,18 @@ impl std::fmt::Debug for Engine {
 impl Engine {
     pub fn new(cfg: SpecConfig) -> Result<Engine> {
         cfg.validate()?;
-        let mut window = vec![0.0f32; cfg.n_fft];
+        let mut window = vec![0.0f64; cfg.n_fft];
         let left = (cfg.n_fft - cfg.win_length) / 2;
         for i in 0..cfg.win_length {
             let phase = 2.0 * std::f64::consts::PI * i as f64 / cfg.win_length as f64;
-            window[left + i] = (0.5 - 0.5 * phase.cos()) as f32;
+            window[left + i] = 0.5 - 0.5 * phase.cos();
         }
-        let fft = RealFftPlanner::<f32>::new().plan_fft_forward(cfg.n_fft);
+        let fft = RealFftPlanner::<f64>::new().plan_fft_forward(cfg.n_fft);
         let bank = SparseBank::build(&cfg);
         let db_offset = match cfg.compression {
             Compression::Db {
                 amin, reference, ..
-            } => 10.0 * amin.max(reference).log10(),
+            } => 10.0 * (amin as f64).max(reference as f64).log10(),
             Compression::Ln { .. } => 0.0,
         };
         let (norm_mean, norm_denom) = match &cfg.norm {
@@ -386,6 +417,7 @@ impl Engine {
             spec: self.fft.make_output_vec(),
             scratch: self.fft.make_scratch_vec(),
             power: vec![0.0; self.cfg.n_fft / 2 + 1],
+            bands: vec![0.0; self.n_bins()],
             padded: Vec::new(),
         }
     }
@@ -393,7 +425,7 @@ impl Engine {
     /// Features of one frame (n_fft samples), before the window-wide clamp and normalisation.
     pub fn frame(&self, w: &mut Worker, input: &[f32], out: &mut [f32]) {
         for ((b, x), win) in w.buf.iter_mut().zip(input).zip(&self.window) {
-            *b = x * win;
+            *b = *x as f64 * win;
         }
         if self
             .fft
@@ -406,16 +438,19 @@ impl Engine {
         for (p, c) in w.power.iter_mut().zip(&w.spec) {
             *p = c.re * c.re + c.im * c.im;
         }
-        self.bank.apply(&w.power, out);
+        self.bank.apply(&w.power, &mut w.bands);
         match self.cfg.compression {
             Compression::Db { amin, .. } => {
-                for v in out.iter_mut() {
-                    *v = 10.0 * v.max(amin).log10() - self.db_offset;
+                let amin = amin as f64;
+                let k = 10.0 / std::f64::consts::LN_10;
+                for (o, v) in out.iter_mut().zip(&w.bands) {
+                    *o = (k * fast_ln(v.max(amin)) - self.db_offset) as f32;
                 }
             }
             Compression::Ln { eps } => {
-                for v in out.iter_mut() {
-                    *v = (*v + eps).ln();
+                let eps = eps as f64;
+                for (o, v) in out.iter_mut().zip(&w.bands) {
+                    *o = fast_ln(v + eps) as f32;
                 }
             }
         }
@@ -504,8 +539,22 @@ mod tests {
         let bank = SparseBank::build(&paper());
         assert_eq!(bank.bands.len(), 128);
         assert!(bank.weights.len() < 1200, "{} weights", bank.weights.len());
-        let peak = bank.weights.iter().fold(0.0f32, |m, &w| m.max(w));
+        let peak = bank.weights.iter().fold(0.0f64, |m, &w| m.max(w));
         assert!(peak <= 1.0 && peak > 0.9);
+    }
+
+    #[test]
+    fn fast_ln_matches_libm() {
+        let mut x = 1e-300f64;
+        while x < 1e300 {
+            for y in [x, x * 1.37, x * 1.4142, x * 1.99] {
+                let (a, b) = (fast_ln(y), y.ln());
+                assert!((a - b).abs() <= 1e-12 * b.abs().max(1.0), "{y}: {a} vs {b}");
+            }
+            x *= 7.3;
+        }
+        assert_eq!(fast_ln(1.0), 0.0);
+        assert!(fast_ln(0.0) == f64::NEG_INFINITY);
     }
 
     #[test]
@@ -529,7 +578,10 @@ mod tests {
         e.frame(&mut w, &x, &mut out);
         let best = (0..128).max_by(|&a, &b| out[a].total_cmp(&out[b])).unwrap();
         let centre = 700.0 * (10f64.powf((best + 1) as f64 * 2840.03 / 129.0 / 2595.0) - 1.0);
-        assert!((centre - 1000.0).abs() < 100.0, "band {best} centre {centre}");
+        assert!(
+            (centre - 1000.0).abs() < 100.0,
+            "band {best} centre {centre}"
+        );
         e.frame(&mut w, &[0.0; 1024], &mut out);
         assert!(out.iter().all(|&v| (v + 100.0).abs() < 1e-4));
     }
@@ -551,7 +603,11 @@ mod tests {
         assert!(c.validate().unwrap_err().message.contains("hop_length=0"));
         let mut c = paper();
         c.win_length = 2048;
-        assert!(c.validate().unwrap_err().message.contains("win_length=2048"));
+        assert!(c
+            .validate()
+            .unwrap_err()
+            .message
+            .contains("win_length=2048"));
         let mut c = paper();
         c.filterbank = Filterbank::Mel {
             n_mels: 64,
@@ -572,8 +628,8 @@ mod tests {
         c.filterbank = Filterbank::AvidPairs;
         let bank = SparseBank::build(&c);
         assert_eq!(bank.bands.len(), 257);
-        let power: Vec<f32> = (0..513).map(|i| i as f32).collect();
-        let mut out = vec![0.0; 257];
+        let power: Vec<f64> = (0..513).map(|i| i as f64).collect();
+        let mut out = vec![0.0f64; 257];
         bank.apply(&power, &mut out);
         assert_eq!(out[0], 0.0);
         assert_eq!(out[1], 1.5);

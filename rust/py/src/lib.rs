@@ -5,12 +5,13 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
 use ht_dsp::{
-    batch, resample_full, Compression, Decoding, DspError, Engine, ErrorKind, Filterbank,
-    MelScale, ResampleKernel, Samples, SpecConfig, Stream,
+    batch, resample_full, Compression, Decoding, DspError, Engine, ErrorKind, Filterbank, MelScale,
+    ResampleKernel, Resampler, Samples, SpecConfig, Stream,
 };
 use numpy::ndarray::{Array1, Array3, Array4};
 use numpy::{
-    IntoPyArray, PyArray1, PyArray3, PyArray4, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods,
+    IntoPyArray, PyArray1, PyArray3, PyArray4, PyReadonlyArray1, PyReadonlyArray2,
+    PyUntypedArrayMethods,
 };
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
@@ -156,7 +157,11 @@ impl NativeConfig {
         let reflect = match pad_mode {
             "reflect" => true,
             "constant" => false,
-            other => return bad(format!("pad_mode={other:?}: must be 'reflect' or 'constant'")),
+            other => {
+                return bad(format!(
+                    "pad_mode={other:?}: must be 'reflect' or 'constant'"
+                ))
+            }
         };
         let scale = match mel_scale {
             "htk" => MelScale::Htk,
@@ -200,7 +205,9 @@ impl NativeConfig {
             _ => return bad("norm_mean and norm_std must both be given or both be None".into()),
         };
         if !(adc_scale.is_finite() && adc_scale != 0.0) {
-            return bad(format!("adc_scale={adc_scale}: must be finite and non-zero"));
+            return bad(format!(
+                "adc_scale={adc_scale}: must be finite and non-zero"
+            ));
         }
         if !adc_bias.is_finite() {
             return bad(format!("adc_bias={adc_bias}: must be finite"));
@@ -327,6 +334,67 @@ fn resample<'py>(
     Ok(Array1::from_vec(y).into_pyarray(py))
 }
 
+/// A streaming resampler for a mono float32 signal (torchaudio's filter, state carried).
+#[pyclass(module = "ht_service._native")]
+struct NativeResampler {
+    kernel: ResampleKernel,
+    state: Resampler,
+}
+
+#[pymethods]
+impl NativeResampler {
+    #[new]
+    #[pyo3(signature = (orig_freq, new_freq, lowpass_filter_width=6, rolloff=0.99))]
+    fn new(
+        orig_freq: i64,
+        new_freq: i64,
+        lowpass_filter_width: i64,
+        rolloff: f64,
+    ) -> PyResult<Self> {
+        let kernel = ResampleKernel::new(
+            positive_u32(orig_freq, "orig_freq")?,
+            positive_u32(new_freq, "new_freq")?,
+            positive_u32(lowpass_filter_width, "lowpass_filter_width")?,
+            rolloff,
+        )
+        .map_err(to_py)?;
+        let state = Resampler::new(&kernel);
+        Ok(NativeResampler { kernel, state })
+    }
+
+    /// Pushes a block; returns the outputs it completed.
+    fn push<'py>(
+        &mut self,
+        py: Python<'py>,
+        x: PyReadonlyArray1<'py, f32>,
+    ) -> PyResult<Bound<'py, PyArray1<f32>>> {
+        let xs = x
+            .as_slice()
+            .map_err(|_| PyValueError::new_err("x: must be C-contiguous"))?;
+        if let Some(v) = xs.iter().find(|v| !v.is_finite()) {
+            return Err(PyValueError::new_err(format!(
+                "x holds a non-finite sample ({v})"
+            )));
+        }
+        let mut out = Vec::new();
+        self.state.push(&self.kernel, xs, &mut out);
+        Ok(Array1::from_vec(out).into_pyarray(py))
+    }
+
+    /// Ends the signal (zero padding like torchaudio) and resets; returns the last outputs.
+    fn finish<'py>(&mut self, py: Python<'py>) -> Bound<'py, PyArray1<f32>> {
+        let mut out = Vec::new();
+        self.state.finish(&self.kernel, &mut out);
+        Array1::from_vec(out).into_pyarray(py)
+    }
+
+    /// Input samples consumed since the start (or the last finish).
+    #[getter]
+    fn consumed(&self) -> i64 {
+        self.state.consumed()
+    }
+}
+
 /// Streaming state of one capture stream (see `ht_service.frontend.StreamingFrontend`).
 #[pyclass(module = "ht_service._native")]
 struct NativeStream {
@@ -442,6 +510,7 @@ impl NativeStream {
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<NativeConfig>()?;
     m.add_class::<NativeStream>()?;
+    m.add_class::<NativeResampler>()?;
     m.add_function(wrap_pyfunction!(spectrogram_batch, m)?)?;
     m.add_function(wrap_pyfunction!(resample, m)?)?;
     Ok(())

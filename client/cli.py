@@ -1,0 +1,374 @@
+"""`ht-client`: the robot-side command.
+
+    ht-client run    --server ws://HOST:8000/v1/stream [--token T] --arm sim|franka|kinematic
+                     [--duration S] [--record EPISODE.h5]
+    ht-client record --teleop keyboard|spacemouse --arm ... --out FOLDER [--task NAME]
+    ht-client devices
+
+`run` executes a served policy through the safety layer with a live status line (tick rate,
+round-trip latency, dropped actions, stale replies, safety interventions) and can record the
+episode. `record` drives the arm from a teleoperation device and writes a crash-safe episode
+file (the policy issue's format). The arm is the simulator (`--arm sim`, a task from
+`client.sim`), a Franka through franky (`--arm franka --franka-host IP`), or `kinematic`, an
+ideal arm that moves nothing real (a dry run of everything else). Sensors: the simulator's own,
+or `--audio-device` / `--camera`, or `--replay EPISODE.h5`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from client.interfaces import Arm, Clock, SensorPacket, SensorSource
+
+log = logging.getLogger("client")
+
+
+class _NoSensors(SensorSource):
+    """For dry runs without any capture: an empty stream with the declared format."""
+
+    def __init__(self, rate: int, channels: int, dtype: str) -> None:
+        self.audio_rate_hz, self.audio_channels, self.audio_dtype = rate, channels, dtype
+        self.camera_rate_hz = 30.0
+
+    def poll(self) -> SensorPacket:
+        return SensorPacket()
+
+
+@dataclass
+class Rig:
+    arm: Arm
+    sensors: SensorSource
+    clock: Clock
+    tool: Any
+    task: Any = None  # a client.sim task, when simulated
+    simulated_time: bool = False
+
+    def close(self) -> None:
+        try:
+            self.sensors.close()
+        finally:
+            if self.task is not None:
+                self.task.close()
+
+
+def _add_rig_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--arm", choices=("sim", "franka", "kinematic"), required=True)
+    p.add_argument("--franka-host", help="the robot's FCI address (--arm franka)")
+    p.add_argument("--franka-mode", choices=("joint", "cartesian", "delta"), default="joint")
+    p.add_argument("--dynamics-factor", type=float, default=0.3, help="franky, 0..1")
+    p.add_argument("--task", default="spatula", help="simulated task (--arm sim), or a label")
+    p.add_argument("--setting", default="train", help="visual setting (sim) or a label")
+    p.add_argument("--seed", type=int, default=0, help="simulated episode seed")
+    p.add_argument("--realtime", action="store_true", help="sim: follow the wall clock")
+    p.add_argument("--replay", type=Path, help="sensors from this episode file")
+    p.add_argument("--audio-device", help="sounddevice input device (index or name)")
+    p.add_argument("--audio-rate", type=int, default=32000)
+    p.add_argument("--audio-channels", type=int, default=4)
+    p.add_argument("--audio-dtype", default="int16", choices=("int16", "int32", "float32"))
+    p.add_argument("--camera", default="none", help="none | opencv[:INDEX] | realsense[:SERIAL]")
+    p.add_argument("--duration", type=float, default=None, help="seconds of control")
+
+
+def _camera(spec: str, clock: Clock) -> SensorSource | None:
+    kind, _, arg = spec.partition(":")
+    if kind == "none":
+        return None
+    if kind == "opencv":
+        from client.sources.camera import OpenCVCamera
+
+        return OpenCVCamera(int(arg) if arg.isdigit() else (arg or 0), clock=clock)
+    if kind == "realsense":
+        from client.sources.camera import RealSenseCamera
+
+        return RealSenseCamera(serial=arg or None, clock=clock)
+    raise ValueError(f"--camera must be none, opencv[:INDEX] or realsense[:SERIAL], got {spec!r}")
+
+
+def build_rig(args: argparse.Namespace) -> Rig:
+    """Arm, sensors and the clock they share (simulated time for the simulator)."""
+    if args.arm == "sim":
+        from client.sim.tasks import make_task
+
+        task = make_task(args.task, realtime=args.realtime)
+        task.reset(args.seed, args.setting)
+        return Rig(task.arm, task.sensors, task.clock, task.arm.tool, task, not args.realtime)
+
+    from client.clocks import WallClock
+
+    clock = WallClock()
+    if args.arm == "franka":
+        if not args.franka_host:
+            raise ValueError("--arm franka needs --franka-host")
+        from client.arms.franka import FrankaArm
+
+        arm: Arm = FrankaArm(
+            args.franka_host,
+            clock=clock,
+            mode=args.franka_mode,
+            dynamics_factor=args.dynamics_factor,
+        )
+        tool = arm.tool
+    else:
+        from client.arms.kinematic import KinematicArm
+        from client.kinematics import FRANKA_HAND_TCP
+
+        arm = KinematicArm(clock, tool=FRANKA_HAND_TCP)
+        tool = FRANKA_HAND_TCP
+
+    if args.replay is not None:
+        from client.sources.replay import EpisodeReplay
+
+        sensors: SensorSource = EpisodeReplay(args.replay, clock)
+    else:
+        camera = _camera(args.camera, clock)
+        if args.audio_device is not None:
+            from client.sources.audio import SoundDeviceAudio
+
+            dev = int(args.audio_device) if args.audio_device.isdigit() else args.audio_device
+            audio: SensorSource = SoundDeviceAudio(
+                device=dev,
+                channels=args.audio_channels,
+                rate_hz=args.audio_rate,
+                dtype=args.audio_dtype,
+                clock=clock,
+            )
+        else:
+            audio = _NoSensors(args.audio_rate, args.audio_channels, args.audio_dtype)
+        if camera is None:
+            sensors = audio
+        else:
+            from client.sources import CombinedSensors
+
+            sensors = CombinedSensors(audio, camera)
+    return Rig(arm, sensors, clock, tool)
+
+
+def _safety(rig: Rig):
+    from client.safety import SafetyLayer
+
+    safety = SafetyLayer(rig.arm, rig.clock, tool=rig.tool)
+    if not rig.simulated_time:
+        # A hung main loop (network, a stuck device) must still get the arm held.
+        safety.start_watchdog_thread()
+    return safety
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from client.runner import StatusLine, finish_recording, open_writer, run_policy
+    from client.safety import SafetyStopError
+    from client.stream import StreamClient
+
+    token = args.token if args.token is not None else os.environ.get("HT_TOKEN")
+    rig = build_rig(args)
+    safety = _safety(rig)
+    s = rig.sensors
+    stream = StreamClient(
+        args.server,
+        audio_rate_hz=int(s.audio_rate_hz),
+        audio_channels=int(s.audio_channels),
+        audio_dtype=str(s.audio_dtype),
+        camera_rate_hz=float(s.camera_rate_hz),
+        token=token,
+        robot_id=args.robot_id,
+    ).start()
+    writer = None
+    code = 0
+    try:
+        if not stream.wait_connected(args.connect_timeout):
+            reason = stream.fatal_error or f"no session within {args.connect_timeout} s"
+            print(
+                f"ht-client: cannot reach the policy server at {args.server}: {reason}",
+                file=sys.stderr,
+            )
+            return 2
+        welcome = stream.welcome or {}
+        if welcome.get("default_bundle"):
+            log.warning("the server runs its built-in default bundle: plumbing only, not a policy")
+        h = args.h if args.h is not None else int(welcome.get("h", 2))
+        rate = float(welcome.get("control_rate_hz", rig.arm.control_rate_hz))
+        if abs(rate - rig.arm.control_rate_hz) > 1e-6:
+            raise ValueError(
+                f"the bundle's control rate {rate} Hz differs from the arm's "
+                f"{rig.arm.control_rate_hz} Hz"
+            )
+        if args.record is not None:
+            writer = open_writer(
+                args.record,
+                s,
+                task=args.task,
+                setting=args.setting,
+                control_rate_hz=rig.arm.control_rate_hz,
+                metadata={
+                    "source": "ht-client run",
+                    "arm": args.arm,
+                    "server": args.server,
+                    "bundle_id": welcome.get("bundle_id"),
+                    "h": h,
+                },
+            )
+        should_stop = (lambda: rig.task.done()) if rig.task is not None else None
+        stats = run_policy(
+            safety,
+            s,
+            rig.clock,
+            stream,
+            h=h,
+            duration_s=args.duration,
+            writer=writer,
+            stream=stream,
+            sync=rig.simulated_time,
+            should_stop=should_stop,
+            status=None if args.quiet else StatusLine(),
+        )
+        success = reward = None
+        if rig.task is not None:
+            success, reward = bool(rig.task.success()), float(rig.task.reward())
+            print(f"task {args.task}: success {success}, reward {reward:.3f}")
+        print(
+            f"executed {stats.executed} actions in {stats.ticks} ticks; dropped "
+            f"{stats.dropped_due + stats.dropped_late}; stale replies "
+            f"{stats.stale_replies + stream.stats.stale_replies}; safety interventions "
+            f"{safety.intervention_count} {dict(safety.interventions)}"
+        )
+        if writer is not None:
+            print(f"recorded {finish_recording(writer, success, reward)}")
+            writer = None
+    except KeyboardInterrupt:
+        code = 130
+    except SafetyStopError as exc:
+        print(f"ht-client: safety stop: {exc}", file=sys.stderr)
+        code = 3
+    finally:
+        safety.stop("ht-client run finished")
+        stream.close()
+        if writer is not None:
+            # Interrupted or stopped: keep what was recorded, marked as not successful.
+            kept = finish_recording(writer, None if code == 130 else False)
+            print(f"recorded (incomplete run) {kept}")
+        rig.close()
+    return code
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from client.runner import StatusLine, finish_recording, open_writer, run_teleop
+    from client.safety import SafetyStopError
+    from client.teleop import KEY_HELP, make_teleop
+
+    rig = build_rig(args)
+    safety = _safety(rig)
+    teleop = make_teleop(args.teleop)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    name = args.name or f"{args.task}_{time.strftime('%Y%m%d-%H%M%S')}.h5"
+    writer = open_writer(
+        out / name,
+        rig.sensors,
+        task=args.task,
+        setting=args.setting,
+        control_rate_hz=rig.arm.control_rate_hz,
+        mic_latency_s=args.mic_latency,
+        metadata={"source": "ht-client record", "teleop": args.teleop, "arm": args.arm},
+    )
+    if args.teleop == "keyboard":
+        print(KEY_HELP, file=sys.stderr)
+    code = 0
+    success: bool | None = None
+    try:
+        steps = run_teleop(
+            safety,
+            rig.sensors,
+            rig.clock,
+            teleop,
+            writer=writer,
+            duration_s=args.duration,
+            status=None if args.quiet else StatusLine(),
+        )
+        success = teleop.success
+        if rig.task is not None:
+            success = bool(rig.task.success())
+        print(f"recorded {steps} steps: {finish_recording(writer, success)}")
+    except KeyboardInterrupt:
+        print(f"interrupted; kept {finish_recording(writer, None)}")
+        code = 130
+    except SafetyStopError as exc:
+        print(f"ht-client: safety stop: {exc}", file=sys.stderr)
+        print(f"kept {finish_recording(writer, False)}")
+        code = 3
+    except BaseException:
+        writer.abort()
+        raise
+    finally:
+        teleop.close()
+        safety.stop("recording finished")
+        rig.close()
+    return code
+
+
+def cmd_devices(args: argparse.Namespace) -> int:
+    from client.sources.audio import list_input_devices
+
+    try:
+        devices = list_input_devices()
+    except RuntimeError as exc:
+        print(f"ht-client: {exc}", file=sys.stderr)
+        return 2
+    for d in devices:
+        print(
+            f"{d['index']:3d}  {d['name']}  in {d['max_input_channels']} ch, "
+            f"default {d['default_samplerate']:.0f} Hz"
+        )
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ht-client", description=__doc__.split("\n\n")[0])
+    parser.add_argument("-v", "--verbose", action="store_true")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run a served policy on an arm")
+    _add_rig_args(run)
+    run.add_argument("--server", required=True, help="ws://HOST:PORT/v1/stream")
+    run.add_argument("--token", default=None, help="bearer token (default: $HT_TOKEN)")
+    run.add_argument("--robot-id", default=None)
+    run.add_argument("--h", type=int, default=None, help="fresh actions per chunk")
+    run.add_argument("--record", type=Path, default=None, help="write the episode here (.h5)")
+    run.add_argument("--connect-timeout", type=float, default=10.0)
+    run.add_argument("--quiet", action="store_true", help="no status line")
+    run.set_defaults(func=cmd_run)
+
+    rec = sub.add_parser("record", help="record a teleoperated demonstration")
+    _add_rig_args(rec)
+    rec.add_argument("--teleop", choices=("keyboard", "spacemouse"), required=True)
+    rec.add_argument("--out", required=True, help="folder for the episode file")
+    rec.add_argument("--name", default=None, help="file name (default: task + timestamp)")
+    rec.add_argument("--mic-latency", type=float, default=0.0, help="calibrated, seconds")
+    rec.add_argument("--quiet", action="store_true")
+    rec.set_defaults(func=cmd_record)
+
+    dev = sub.add_parser("devices", help="list audio input devices")
+    dev.set_defaults(func=cmd_devices)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, RuntimeError) as exc:
+        print(f"ht-client: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

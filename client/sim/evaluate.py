@@ -1,0 +1,154 @@
+"""Closed-loop evaluation: a policy served by the real service drives the simulated arm through
+the client's streaming client, executor and safety layer (the code a robot runs).
+
+Per episode: reset the task, open a fresh streaming session (a session's sample clock starts
+with the episode), run the executor on the simulated clock with `sync=True` (the simulation
+waits for the server's reply instead of running ahead, so results do not depend on this
+machine's speed), stream the synthesised audio and rendered frames before every tick, stop
+when the task is done or has been successful for `hold_success_s`.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from client.sim.runner import EpisodeResult, make_safety, open_writer, summarize
+from client.sim.tasks import Task
+
+
+def stream_url(server: str) -> str:
+    """http(s)://host:port[/] or ws(s)://... -> the WebSocket streaming endpoint."""
+    url = server.rstrip("/")
+    if url.startswith("http://"):
+        url = "ws://" + url[len("http://") :]
+    elif url.startswith("https://"):
+        url = "wss://" + url[len("https://") :]
+    elif not url.startswith(("ws://", "wss://")):
+        raise ValueError(f"server must be an http(s):// or ws(s):// URL, got {server!r}")
+    if not url.endswith("/v1/stream"):
+        url += "/v1/stream"
+    return url
+
+
+def run_policy_episode(
+    task: Task,
+    seed: int,
+    setting: str,
+    server: str,
+    *,
+    token: str | None = None,
+    h: int = 2,
+    hold_success_s: float = 0.5,
+    connect_timeout_s: float = 30.0,
+    out_path: str | Path | None = None,
+    on_tick=None,
+) -> EpisodeResult:
+    """One closed-loop episode against a running server; returns success, reward and the
+    executor's counters in `metrics`."""
+    from client.executor import Executor
+    from client.stream import StreamClient
+
+    task.reset(seed, setting)
+    safety = make_safety(task)
+    sens = task.sensors
+    client = StreamClient(
+        stream_url(server),
+        audio_rate_hz=sens.audio_rate_hz,
+        audio_channels=sens.audio_channels,
+        audio_dtype=sens.audio_dtype,
+        camera_rate_hz=sens.camera_rate_hz,
+        token=token,
+        robot_id=f"sim-{task.name}-{setting}-{seed}",
+    )
+    writer = open_writer(Path(out_path), task, {"policy_server": server}) if out_path else None
+    dt = 1.0 / task.arm.control_rate_hz
+    success_for = [0.0]
+
+    def before_tick(_t: float) -> None:
+        packet = sens.poll()
+        client.send_packet(packet)
+        if writer is not None:
+            for block in packet.audio:
+                writer.add_audio(block.samples, block.first_sample_index, block.capture_time_s)
+            for frame in packet.frames:
+                writer.add_frame(frame.jpeg, frame.capture_time_s)
+
+    def tick_hook(info) -> None:
+        if writer is not None:
+            writer.add_step(info.time_s, info.state.ee_pose, action=info.action, q=info.state.q)
+        if on_tick is not None:
+            on_tick(info)
+
+    def should_stop() -> bool:
+        success_for[0] = success_for[0] + dt if task.success() else 0.0
+        return success_for[0] >= hold_success_s or task.done()
+
+    t_wall = time.monotonic()
+    try:
+        if writer is not None:
+            writer.__enter__()
+        client.start()
+        if not client.wait_connected(connect_timeout_s):
+            raise RuntimeError(f"could not connect to {stream_url(server)} in {connect_timeout_s} s")
+        executor = Executor(safety, client, task.clock, h=h, sync=True, on_tick=tick_hook)
+        stats = executor.run(
+            duration_s=task.max_duration_s, before_tick=before_tick, should_stop=should_stop
+        )
+        success, reward = task.success(), task.reward()
+        path = str(writer.finish(success=success, reward=reward)) if writer is not None else None
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    finally:
+        client.close()
+        safety.stop("episode end")
+    lat = stats.latency_quantile_s(0.5)
+    metrics = {
+        **task.metrics(),
+        "executed": stats.executed,
+        "dropped_late": stats.dropped_late,
+        "stale_replies": stats.stale_replies,
+        "requests": stats.requests,
+        "latency_p50_s": None if lat is None else round(lat, 4),
+        "safety_interventions": dict(safety.interventions),
+        "wall_s": round(time.monotonic() - t_wall, 2),
+    }
+    return EpisodeResult(
+        task.name, setting, int(seed), success, reward, stats.ticks, task.sim.time, metrics, path
+    )
+
+
+def evaluate(
+    task: Task,
+    server: str,
+    n: int,
+    settings: tuple[str, ...] = ("train", "test"),
+    *,
+    seed: int = 1000,
+    token: str | None = None,
+    h: int = 2,
+    out_dir: str | Path | None = None,
+    log=None,
+) -> dict:
+    """n closed-loop episodes per setting (seeds seed .. seed+n-1, the same hidden geometry in
+    each setting); returns a JSON-able report with the per-episode results."""
+    results: list[EpisodeResult] = []
+    for setting in settings:
+        for k in range(n):
+            path = None
+            if out_dir is not None:
+                path = Path(out_dir) / f"{task.name}_{setting}_{seed + k:05d}.h5"
+            r = run_policy_episode(task, seed + k, setting, server, token=token, h=h, out_path=path)
+            results.append(r)
+            if log is not None:
+                log(json.dumps(r.to_dict()))
+    return {
+        "task": task.name,
+        "server": server,
+        "h": h,
+        "per_setting": summarize(results),
+        "episodes": [r.to_dict() for r in results],
+    }

@@ -1,0 +1,75 @@
+"""Play an episode file back as a live `SensorSource`, on any clock.
+
+The episode's capture times are shifted so that its first sample lands at the clock's time
+when the replay starts; then each `poll()` returns the audio and frames whose (shifted) capture
+time has passed. Sample indices are the recorded device counter, so the server sees exactly the
+recorded stream, gaps included. Used to check a served policy against a recorded demonstration
+and to test the streaming path without devices.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from client.interfaces import AudioBlock, CameraFrame, Clock, SensorPacket, SensorSource
+
+
+class EpisodeReplay(SensorSource):
+    def __init__(self, path: str | Path, clock: Clock, *, start_s: float | None = None) -> None:
+        from ht_service.episodes import EpisodeReader
+
+        self.reader = EpisodeReader(path)
+        self.clock = clock
+        meta = self.reader.meta
+        self.audio_rate_hz = int(meta["audio_rate_hz"])
+        self.audio_channels = int(meta["audio_channels"])
+        self.audio_dtype = str(meta["audio_dtype"])
+        self.camera_rate_hz = float(meta["camera_rate_hz"])
+        firsts = []
+        if self.reader.n_audio_samples:
+            firsts.append(self.reader.time_of_sample(0))
+        if self.reader.n_frames:
+            firsts.append(float(self.reader.frame_times_s[0]))
+        self.episode_t0_s = min(firsts) if firsts else 0.0
+        start = clock.now() if start_s is None else float(start_s)
+        self.offset_s = start - self.episode_t0_s  # clock time = episode time + offset
+        self._audio_pos = 0
+        self._frame_pos = 0
+
+    def to_clock(self, episode_time_s: float) -> float:
+        return float(episode_time_s) + self.offset_s
+
+    @property
+    def finished(self) -> bool:
+        return (
+            self._audio_pos >= self.reader.n_audio_samples
+            and self._frame_pos >= self.reader.n_frames
+        )
+
+    def poll(self) -> SensorPacket:
+        t_episode = self.clock.now() - self.offset_s
+        packet = SensorPacket()
+        n = self.reader.n_audio_samples
+        if self._audio_pos < n:
+            end = int(np.clip(self.reader.sample_at_time(t_episode), self._audio_pos, n))
+            if end > self._audio_pos:
+                samples = np.asarray(self.reader.audio[self._audio_pos : end])
+                packet.audio.append(
+                    AudioBlock(
+                        samples=samples,
+                        first_sample_index=self.reader.first_sample_counter + self._audio_pos,
+                        capture_time_s=self.to_clock(self.reader.time_of_sample(self._audio_pos)),
+                    )
+                )
+                self._audio_pos = end
+        times = self.reader.frame_times_s
+        while self._frame_pos < self.reader.n_frames and times[self._frame_pos] <= t_episode + 1e-9:
+            i = self._frame_pos
+            packet.frames.append(CameraFrame(self.reader.jpeg(i), self.to_clock(times[i]), i))
+            self._frame_pos += 1
+        return packet
+
+    def close(self) -> None:
+        self.reader.close()

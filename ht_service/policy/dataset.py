@@ -1,0 +1,411 @@
+"""Per-step training samples from episode files.
+
+For control step t of an episode:
+
+* the frame of step t is the latest frame captured at or before the step's time; the model sees
+  the frames nearest to that frame's capture time plus each offset (``frame_offsets`` at
+  ``frame_rate_hz``: t-45, t-30, t-15, t at 30 Hz), the first frame standing in before the start;
+* the audio window ends at that frame's capture time plus the episode's ``mic_latency_s``, mapped
+  to a capture-rate sample by the fitted audio clock, and is computed by the shared frontend
+  (``ht_service.frontend.spectrogram_batch``: the exact function serving uses);
+* the targets are the next H actions (t .. t+H-1), normalised, with a mask past the episode end.
+
+Spectrograms are computed once per episode (one batch call) and kept in memory; decoded, resized
+frames are cached up to ``TrainConfig.frame_cache_bytes``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+
+from ht_service.episodes import EpisodeReader, validate_folder
+from ht_service.imaging import decode_jpeg, resize_short
+from ht_service.policy.config import ModelConfig, TrainConfig
+from ht_service.policy.normalization import Normalization
+
+__all__ = [
+    "EpisodeData",
+    "StepDataset",
+    "compute_normalization",
+    "frame_indices_for_steps",
+    "load_episode_data",
+    "load_frontend",
+    "make_frontend_config",
+    "split_episodes",
+]
+
+log = logging.getLogger(__name__)
+
+
+def load_frontend() -> ModuleType:
+    """The shared audio frontend (imported lazily: it is built by its own package)."""
+    try:
+        import ht_service.frontend as frontend
+    except ImportError as exc:
+        raise RuntimeError(
+            "ht_service.frontend is not available (build the Rust extension: "
+            f"`pip install -e .`): {exc}"
+        ) from exc
+    return frontend
+
+
+@dataclass
+class EpisodeData:
+    """One episode prepared for sampling."""
+
+    name: str
+    path: str
+    setting: str
+    task: str
+    n_steps: int
+    frame_idx: np.ndarray  # (T, n_offsets) frame indices per step
+    audio_end: np.ndarray  # (T,) exclusive end row of each step's audio window
+    actions: np.ndarray  # (T, 6) raw robot-unit actions
+    jpegs: list[bytes]
+    frames: list[np.ndarray | None] = field(default_factory=list)  # resized uint8 cache
+    spec: np.ndarray | None = None  # (T, 1, T_a, F) normalised features
+    raw_spec: np.ndarray | None = None  # before normalisation (freed after stats)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def frame_indices_for_steps(
+    frame_times: np.ndarray, step_times: np.ndarray, offsets: Sequence[int], rate_hz: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(T,) frame of each step and (T, len(offsets)) frame indices for the offsets.
+
+    Offsets are converted to times and matched to the nearest captured frame, so a camera with
+    dropped frames or another rate still gets frames from the right moments.
+    """
+    ft = np.asarray(frame_times, dtype=np.float64)
+    if ft.size == 0:
+        raise ValueError("episode has no camera frames")
+    st = np.asarray(step_times, dtype=np.float64)
+    cur = np.searchsorted(ft, st + 1e-9, side="right") - 1
+    cur = np.clip(cur, 0, ft.size - 1)
+    targets = ft[cur][:, None] + np.asarray(offsets, dtype=np.float64)[None, :] / rate_hz
+    hi = np.clip(np.searchsorted(ft, targets), 0, ft.size - 1)
+    lo = np.clip(hi - 1, 0, ft.size - 1)
+    nearest = np.where(np.abs(ft[lo] - targets) <= np.abs(ft[hi] - targets), lo, hi)
+    nearest = np.minimum(nearest, cur[:, None])  # never a frame after the current one
+    return cur, nearest.astype(np.int64)
+
+
+def make_frontend_config(
+    cfg: ModelConfig, metadata: dict[str, Any] | None = None, frontend: ModuleType | None = None
+) -> Any:
+    """The frontend preset of ``cfg``, with the episodes' ADC calibration where they carry one."""
+    fe = frontend or load_frontend()
+    fc = fe.FrontendConfig.preset(cfg.audio_preset)
+    md = metadata or {}
+    changes = {}
+    for key in ("adc_bias", "adc_scale"):
+        if key in md and hasattr(fc, key) and getattr(fc, key) != md[key]:
+            changes[key] = type(getattr(fc, key))(md[key])
+    if changes:
+        fc = dataclasses.replace(fc, **changes)
+    return fc
+
+
+def _unnormalized(fc: Any) -> Any:
+    """The same frontend without per-bin normalisation (to measure the statistics)."""
+    for attr in ("without_normalization",):
+        if hasattr(fc, attr):
+            return getattr(fc, attr)()
+    n = fc.n_bins
+    return fc.with_normalization(np.zeros(n), np.ones(n))
+
+
+def load_episode_data(
+    path: str | Path,
+    cfg: ModelConfig,
+    frontend_config: Any | None,
+    frontend: ModuleType | None = None,
+) -> EpisodeData:
+    """Read one episode: frames (JPEG bytes), indices, actions and raw spectrograms."""
+    with EpisodeReader(path) as r:
+        if r.n_steps == 0:
+            raise ValueError(f"{path}: episode has no control steps")
+        cur, idx = frame_indices_for_steps(
+            r.frame_times_s, r.step_times_s, cfg.frame_offsets, cfg.frame_rate_hz
+        )
+        lat = r.meta["mic_latency_s"]
+        ends = np.array([r.sample_at_time(r.frame_times_s[c] + lat) for c in cur], dtype=np.int64)
+        ends = np.clip(ends, 0, r.n_audio_samples)
+        jpegs = [r.jpeg(i) for i in range(r.n_frames)]
+        raw = None
+        if cfg.has_audio:
+            if frontend_config is None:
+                raise ValueError("an audio variant needs a frontend config")
+            fe = frontend or load_frontend()
+            raw = np.asarray(
+                fe.spectrogram_batch(
+                    r.audio, r.meta["audio_rate_hz"], _unnormalized(frontend_config), ends
+                ),
+                dtype=np.float32,
+            )
+        return EpisodeData(
+            name=Path(path).name,
+            path=str(path),
+            setting=r.meta["setting"],
+            task=r.meta["task"],
+            n_steps=r.n_steps,
+            frame_idx=idx,
+            audio_end=ends,
+            actions=r.actions.astype(np.float64),
+            jpegs=jpegs,
+            frames=[None] * r.n_frames,
+            raw_spec=raw,
+            meta={"audio_rate_hz": r.meta["audio_rate_hz"], "metadata": r.meta["metadata"]},
+        )
+
+
+def split_episodes(
+    names: Sequence[str], val_fraction: float, seed: int, min_val: int = 1
+) -> tuple[list[str], list[str]]:
+    """Deterministic split by episode (never by step: neighbouring steps are near-duplicates)."""
+    names = sorted(names)
+    n = len(names)
+    if n == 0:
+        raise ValueError("no usable episodes")
+    if n == 1 or val_fraction <= 0:
+        return names, []
+    n_val = min(n - 1, max(min_val, round(val_fraction * n)))
+    order = np.random.default_rng(seed).permutation(n)
+    val = sorted(names[i] for i in order[:n_val])
+    train = sorted(names[i] for i in order[n_val:])
+    return train, val
+
+
+def compute_normalization(
+    train: Sequence[EpisodeData],
+    tcfg: TrainConfig,
+    frontend_config: Any | None,
+) -> Normalization:
+    """Action mean/std over all training steps; per-bin audio mean/std over training windows."""
+    acts = np.concatenate([e.actions for e in train], axis=0)
+    a_mean = acts.mean(axis=0)
+    a_std = acts.std(axis=0)
+    a_std = np.where(a_std < tcfg.action_std_floor, 1.0, a_std)
+    audio_mean = audio_std = None
+    fdict = None
+    if frontend_config is not None and train and train[0].raw_spec is not None:
+        n_bins = train[0].raw_spec.shape[-1]
+        s1 = np.zeros(n_bins)
+        s2 = np.zeros(n_bins)
+        count = 0
+        for e in train:
+            x = e.raw_spec.reshape(-1, n_bins).astype(np.float64)
+            s1 += x.sum(axis=0)
+            s2 += (x * x).sum(axis=0)
+            count += x.shape[0]
+        audio_mean = s1 / count
+        audio_std = np.sqrt(np.maximum(s2 / count - audio_mean**2, 0.0))
+        audio_std = np.maximum(audio_std, tcfg.audio_std_floor)
+        fdict = frontend_config.with_normalization(audio_mean, audio_std).to_dict()
+    return Normalization(
+        action_mean=a_mean,
+        action_std=a_std,
+        audio_mean=audio_mean,
+        audio_std=audio_std,
+        frontend=fdict,
+        extra={"n_train_episodes": len(train), "n_train_steps": int(acts.shape[0])},
+    )
+
+
+def apply_audio_normalization(
+    episodes: Sequence[EpisodeData],
+    norm: Normalization,
+    frontend_config: Any | None,
+    frontend: ModuleType | None = None,
+    dtype: Any = np.float32,
+) -> None:
+    """Normalise each episode's spectrograms the way the frontend does, checked against it.
+
+    The check recomputes a few windows with the normalised frontend config; if they differ (a
+    different normalisation formula), every episode is recomputed through the frontend itself, so
+    training inputs always equal serving inputs.
+    """
+    if norm.audio_mean is None or frontend_config is None:
+        return
+    fe = frontend or load_frontend()
+    fc_norm = frontend_config.with_normalization(norm.audio_mean, norm.audio_std)
+    mean = np.asarray(fc_norm.norm_mean, dtype=np.float32)
+    std = np.asarray(fc_norm.norm_std, dtype=np.float32) + np.float32(
+        getattr(fc_norm, "norm_eps", 0.0)
+    )
+    exact = True
+    for i, e in enumerate(episodes):
+        if e.raw_spec is None:
+            continue
+        if i == 0:
+            with EpisodeReader(e.path) as r:
+                rows = np.arange(0, e.n_steps, max(1, e.n_steps // 4))[:4]
+                ref = np.asarray(
+                    fe.spectrogram_batch(
+                        r.audio, r.meta["audio_rate_hz"], fc_norm, e.audio_end[rows]
+                    )
+                )
+            mine = (e.raw_spec[rows] - mean) / std
+            exact = bool(np.allclose(mine, ref, rtol=1e-4, atol=1e-4))
+            if not exact:
+                log.warning("frontend normalisation differs from (x-mean)/std: recomputing")
+        if exact:
+            e.spec = ((e.raw_spec - mean) / std).astype(dtype)
+        else:
+            with EpisodeReader(e.path) as r:
+                e.spec = np.asarray(
+                    fe.spectrogram_batch(r.audio, r.meta["audio_rate_hz"], fc_norm, e.audio_end),
+                    dtype=dtype,
+                )
+        e.raw_spec = None
+
+
+class StepDataset:
+    """All (episode, step) samples of some episodes; builds batches (torch imported lazily)."""
+
+    def __init__(
+        self,
+        episodes: Sequence[EpisodeData],
+        cfg: ModelConfig,
+        norm: Normalization,
+        tcfg: TrainConfig | None = None,
+    ) -> None:
+        self.episodes = list(episodes)
+        self.cfg = cfg
+        self.tcfg = tcfg or TrainConfig()
+        self.norm = norm
+        h = cfg.horizon
+        self.index = np.array(
+            [(ei, t) for ei, e in enumerate(self.episodes) for t in range(e.n_steps)],
+            dtype=np.int64,
+        ).reshape(-1, 2)
+        self._targets = []
+        self._masks = []
+        for e in self.episodes:
+            a = norm.normalize_actions(e.actions).astype(np.float32)
+            pad = np.concatenate([a, np.zeros((h, a.shape[1]), np.float32)])
+            m = np.concatenate([np.ones(e.n_steps, np.float32), np.zeros(h, np.float32)])
+            self._targets.append(pad)
+            self._masks.append(m)
+        self._cache_bytes = 0
+        self._pool: ThreadPoolExecutor | None = None
+
+    def __len__(self) -> int:
+        return int(self.index.shape[0])
+
+    # -- frames ----------------------------------------------------------------------------
+    def _frame(self, ei: int, fi: int) -> np.ndarray:
+        e = self.episodes[ei]
+        img = e.frames[fi]
+        if img is None:
+            img = resize_short(decode_jpeg(e.jpegs[fi]), self.cfg.image.resize_short)
+            if self._cache_bytes + img.nbytes <= self.tcfg.frame_cache_bytes:
+                e.frames[fi] = img
+                self._cache_bytes += img.nbytes
+        return img
+
+    def _frames_for(self, pairs: np.ndarray) -> list[list[np.ndarray]]:
+        need = {
+            (int(ei), int(fi))
+            for ei, t in pairs
+            for fi in self.episodes[ei].frame_idx[t]
+            if self.episodes[ei].frames[fi] is None
+        }
+        if len(need) > 8 and self.tcfg.decode_threads > 1:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(self.tcfg.decode_threads)
+            list(self._pool.map(lambda k: self._frame(*k), sorted(need)))
+        return [
+            [self._frame(int(ei), int(fi)) for fi in self.episodes[ei].frame_idx[t]]
+            for ei, t in pairs
+        ]
+
+    # -- batches ---------------------------------------------------------------------------
+    def batch(self, rows: np.ndarray, augment: bool = False, generator: Any = None) -> dict:
+        """Tensors for samples ``rows`` (indices into ``self.index``).
+
+        images (B, F, 3, S, S) float32 0..255, spec (B, 1, T, F) or None, target (B, H, 6),
+        mask (B, H). Augmentation (random crop + colour jitter, one draw per sample shared by
+        its frames) uses ``generator`` only, so runs are reproducible and resumable.
+        """
+        import torch
+
+        from ht_service.policy.augment import color_jitter
+
+        pairs = self.index[np.asarray(rows, dtype=np.int64)]
+        crop = self.cfg.image.crop
+        frames = self._frames_for(pairs)
+        b = len(pairs)
+        nf = self.cfg.n_frames_in
+        images = torch.empty((b, nf, 3, crop, crop), dtype=torch.uint8)
+        jitter_rows = []
+        for i, fs in enumerate(frames):
+            h, w = fs[0].shape[:2]
+            top, left = (h - crop) // 2, (w - crop) // 2
+            do_aug = False
+            if augment:
+                u = torch.rand((), generator=generator).item()
+                do_aug = u < self.tcfg.aug_p
+                if do_aug:
+                    top = int(torch.randint(0, h - crop + 1, (), generator=generator))
+                    left = int(torch.randint(0, w - crop + 1, (), generator=generator))
+            stack = np.stack([f[top : top + crop, left : left + crop] for f in fs])
+            images[i] = torch.from_numpy(np.ascontiguousarray(stack.transpose(0, 3, 1, 2)))
+            if do_aug:
+                jitter_rows.append(i)
+        out_images = images.float()
+        for i in jitter_rows:
+            out_images[i] = color_jitter(images[i], self.tcfg.color_jitter, generator).float()
+        targets = np.stack(
+            [self._targets[ei][t : t + self.cfg.horizon] for ei, t in pairs]
+        )  # (B, H, 6)
+        masks = np.stack([self._masks[ei][t : t + self.cfg.horizon] for ei, t in pairs])
+        spec = None
+        if self.cfg.has_audio:
+            spec = torch.from_numpy(
+                np.stack([self.episodes[ei].spec[t] for ei, t in pairs]).astype(np.float32)
+            )
+        return {
+            "images": out_images,
+            "spec": spec,
+            "target": torch.from_numpy(targets),
+            "mask": torch.from_numpy(masks),
+            "pairs": pairs,
+        }
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+
+def load_folder(
+    episodes: str | Path | Sequence[str | Path],
+) -> tuple[list[Path], list[str]]:
+    """Usable episode paths and the errors of the unusable ones."""
+    if isinstance(episodes, (str, Path)) and Path(episodes).is_dir():
+        results = validate_folder(episodes)
+        good = [Path(r.path) for r in results if r.ok]
+        bad = [r.error or r.path for r in results if not r.ok]
+        return good, bad
+    paths = [Path(p) for p in ([episodes] if isinstance(episodes, (str, Path)) else episodes)]
+    return paths, []
+
+
+def spec_storage_dtype(n_values: int, limit_bytes: int = 2 << 30) -> Any:
+    """float32 when the spectrograms fit in ``limit_bytes``, else float16 (halves memory)."""
+    return np.float32 if n_values * 4 <= limit_bytes else np.float16
+
+
+def n_batches(n: int, batch_size: int) -> int:
+    return max(1, math.ceil(n / batch_size))

@@ -1,0 +1,279 @@
+"""Offline batch scoring jobs over HTTP (``/v1/score``; docs/protocol.md §4).
+
+Jobs run one at a time in their own worker thread (not the live inference pool, so a long job
+never queues ahead of a robot's chunk). Episode names are resolved under ``HT_DATA_ROOT`` and
+must stay inside it; uploads go to a per-job temporary folder that is removed afterwards.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import shutil
+import tempfile
+import threading
+import time
+import uuid
+from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse, Response
+from starlette.datastructures import UploadFile
+
+from ht_service.server.act import limited_request, read_body
+from ht_service.server.errors import ApiError
+
+log = logging.getLogger("ht_service.server")
+
+__all__ = ["Job", "JobManager", "install_jobs", "resolve_under_root"]
+
+MAX_EPISODES_PER_JOB = 10000
+
+
+def resolve_under_root(root: Path, name: Any) -> Path:
+    """``root / name`` if it is a file inside ``root`` (symlinks resolved), else ApiError 400/404.
+
+    Absolute names, ``..`` components and links pointing outside are refused.
+    """
+    if not isinstance(name, str) or not name or len(name) > 1024 or "\x00" in name:
+        raise ApiError(400, "bad_path", f"episode name {name!r} must be a non-empty string")
+    p = Path(name)
+    if p.is_absolute() or name.startswith(("/", "\\")) or ".." in p.parts or "\\" in name:
+        raise ApiError(
+            400, "bad_path", f"episode name {name!r} must be relative to the data root, no '..'"
+        )
+    root_r = root.resolve()
+    full = (root_r / p).resolve()
+    if not full.is_relative_to(root_r):
+        raise ApiError(400, "bad_path", f"episode name {name!r} resolves outside the data root")
+    if not full.is_file():
+        raise ApiError(404, "not_found", f"episode {name!r} does not exist under the data root")
+    return full
+
+
+@dataclass
+class Job:
+    id: str
+    names: list[str]
+    paths: list[Path]
+    stride: int
+    tmpdir: Path | None = None
+    status: str = "queued"
+    error: str | None = None
+    created: float = field(default_factory=time.time)
+    finished: float | None = None
+    episodes_done: int = 0
+    steps_done: int = 0
+    steps_total: int = 0
+    result: Any = None  # ScoreResult
+    result_dict: dict[str, Any] | None = None
+    cancel: threading.Event = field(default_factory=threading.Event)
+
+    def status_dict(self) -> dict[str, Any]:
+        total = self.steps_total
+        return {
+            "job_id": self.id,
+            "status": self.status,
+            "progress": {
+                "episodes_done": self.episodes_done,
+                "episodes_total": len(self.paths),
+                "steps_done": self.steps_done,
+                "steps_total": total,
+                "fraction": (self.steps_done / total) if total else (1.0 if self.finished else 0.0),
+            },
+            "error": self.error,
+            "summary": None if self.result_dict is None else self.result_dict["summary"],
+            "created": self.created,
+            "finished": self.finished,
+        }
+
+
+class JobManager:
+    def __init__(self, state: Any) -> None:
+        self.state = state
+        self.jobs: OrderedDict[str, Job] = OrderedDict()
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ht-score")
+        self._lock = threading.Lock()
+
+    def submit(self, job: Job) -> None:
+        with self._lock:
+            self.jobs[job.id] = job
+            finished = [j for j in self.jobs.values() if j.finished is not None]
+            while len(finished) > self.state.settings.max_jobs:
+                old = finished.pop(0)
+                self.jobs.pop(old.id, None)
+        self._executor.submit(self._run, job)
+
+    def get(self, job_id: str) -> Job:
+        job = self.jobs.get(job_id)
+        if job is None:
+            raise ApiError(404, "not_found", f"no scoring job {job_id!r}")
+        return job
+
+    def _run(self, job: Job) -> None:
+        from ht_service.scoring import ScoreCancelled, count_steps, score_episodes
+
+        try:
+            if job.cancel.is_set():
+                job.status = "cancelled"
+                return
+            job.status = "running"
+            policy = self.state.policy
+            if policy is None:
+                raise RuntimeError(f"server not ready: {self.state.not_ready_reason}")
+            job.steps_total = sum(count_steps(p, job.stride) for p in job.paths)
+
+            def progress(episodes: int, steps: int) -> None:
+                job.episodes_done = episodes
+                job.steps_done = steps
+
+            res = score_episodes(
+                policy,
+                job.paths,
+                names=job.names,
+                stride=job.stride,
+                batch=self.state.settings.score_batch,
+                progress=progress,
+                cancelled=job.cancel.is_set,
+            )
+            job.result = res
+            job.result_dict = res.to_dict(np.asarray(policy.action_std, dtype=np.float64))
+            job.status = "done"
+        except ScoreCancelled:
+            job.status = "cancelled"
+        except Exception as exc:
+            log.exception("scoring job %s failed", job.id)
+            job.status = "failed"
+            job.error = f"{type(exc).__name__}: {exc}"
+        finally:
+            job.finished = time.time()
+            if job.tmpdir is not None:
+                shutil.rmtree(job.tmpdir, ignore_errors=True)
+
+    def shutdown(self) -> None:
+        for job in list(self.jobs.values()):
+            job.cancel.set()
+        self._executor.shutdown(wait=False, cancel_futures=True)
+
+
+def _stride(v: Any) -> int:
+    if v is None or v == "":
+        return 1
+    try:
+        s = int(v)
+    except (TypeError, ValueError):
+        raise ApiError(400, "bad_field", f"stride must be an int, got {v!r}", "stride") from None
+    if isinstance(v, bool) or not 1 <= s <= 10000:
+        raise ApiError(422, "invalid_value", f"stride must be in 1..10000, got {v!r}", "stride")
+    return s
+
+
+def install_jobs(app: FastAPI, state: Any, auth: Any) -> None:
+    settings = state.settings
+
+    @app.post("/v1/score", dependencies=[auth], status_code=202)
+    async def create_job(request: Request) -> JSONResponse:
+        if state.policy is None or not state.ready:
+            raise ApiError(503, "not_ready", f"server not ready: {state.not_ready_reason}")
+        media = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        job_id = uuid.uuid4().hex[:16]
+        if media == "application/json":
+            import json
+
+            body = await read_body(request, 1 << 20)
+            try:
+                req = json.loads(body)
+            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+                raise ApiError(400, "bad_json", f"body is not valid JSON: {exc}") from None
+            if not isinstance(req, dict):
+                raise ApiError(400, "bad_json", "body must be a JSON object")
+            if settings.data_root is None:
+                raise ApiError(
+                    400,
+                    "no_data_root",
+                    "this server has no HT_DATA_ROOT; upload the episode files instead",
+                )
+            names = req.get("episodes")
+            if not isinstance(names, list) or not names or len(names) > MAX_EPISODES_PER_JOB:
+                raise ApiError(
+                    400, "bad_field", "episodes must be a non-empty list of names", "episodes"
+                )
+            paths = [resolve_under_root(settings.data_root, n) for n in names]
+            job = Job(job_id, [str(n) for n in names], paths, _stride(req.get("stride")))
+        elif media == "multipart/form-data":
+            tmp = Path(tempfile.mkdtemp(prefix=f"ht-score-{job_id}-"))
+            try:
+                form = await limited_request(request, settings.max_upload_bytes).form(
+                    max_files=MAX_EPISODES_PER_JOB, max_fields=8
+                )
+                names, paths = [], []
+                for i, part in enumerate(form.getlist("episodes")):
+                    if not isinstance(part, UploadFile):
+                        raise ApiError(400, "bad_field", "episodes parts must be files", "episodes")
+                    base = Path(part.filename or f"episode_{i}.h5").name or f"episode_{i}.h5"
+                    dest = tmp / f"{i:05d}_{base}"
+                    with open(dest, "wb") as out:
+                        await asyncio.to_thread(shutil.copyfileobj, part.file, out, 1 << 20)
+                    names.append(base)
+                    paths.append(dest)
+                if not paths:
+                    raise ApiError(400, "bad_field", "no 'episodes' file parts", "episodes")
+                stride = form.get("stride")
+                job = Job(
+                    job_id,
+                    names,
+                    paths,
+                    _stride(stride if isinstance(stride, str) else None),
+                    tmpdir=tmp,
+                )
+            except ApiError:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
+            except Exception as exc:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise ApiError(400, "bad_message", f"unreadable multipart body: {exc}") from None
+        else:
+            raise ApiError(
+                415,
+                "unsupported_media_type",
+                f"Content-Type {media or '(none)'!r}: send application/json (names under the "
+                "data root) or multipart/form-data (uploads)",
+            )
+        state.jobs.submit(job)
+        return JSONResponse(
+            {"job_id": job.id, "status": job.status, "episodes": len(job.paths)}, status_code=202
+        )
+
+    @app.get("/v1/score/{job_id}", dependencies=[auth])
+    async def job_status(job_id: str) -> dict[str, Any]:
+        return state.jobs.get(job_id).status_dict()
+
+    @app.get("/v1/score/{job_id}/result", dependencies=[auth])
+    async def job_result(job_id: str, format: str = "json", table: str = "steps") -> Response:
+        job = state.jobs.get(job_id)
+        if job.status != "done" or job.result is None:
+            raise ApiError(409, "not_done", f"job {job_id} is {job.status}, not done")
+        if format == "json":
+            return JSONResponse(job.result_dict)
+        if format != "csv":
+            raise ApiError(422, "invalid_value", f"format must be json or csv, got {format!r}")
+        if table == "steps":
+            text = job.result.steps_csv(np.asarray(state.policy.action_std, dtype=np.float64))
+        elif table == "episodes":
+            text = job.result.episodes_csv()
+        else:
+            raise ApiError(422, "invalid_value", f"table must be steps or episodes, got {table!r}")
+        return Response(text, media_type="text/csv")
+
+    @app.delete("/v1/score/{job_id}", dependencies=[auth])
+    async def cancel_job(job_id: str) -> dict[str, Any]:
+        job = state.jobs.get(job_id)
+        job.cancel.set()
+        if job.status == "queued":
+            job.status = "cancelled"
+        return job.status_dict()

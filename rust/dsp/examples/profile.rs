@@ -1,0 +1,95 @@
+//! Times the stages of the paper16k path (run: cargo run --release --example profile).
+use ht_dsp::*;
+use std::time::Instant;
+
+fn main() {
+    let cfg = SpecConfig {
+        sample_rate: 16000,
+        n_fft: 1024,
+        win_length: 1024,
+        hop: 160,
+        n_frames: 200,
+        center: false,
+        reflect: true,
+        window_samples: 0,
+        filterbank: Filterbank::Mel {
+            n_mels: 128,
+            f_min: 0.0,
+            f_max: 8000.0,
+            scale: MelScale::Htk,
+            slaney_norm: false,
+        },
+        compression: Compression::Db {
+            amin: 1e-10,
+            reference: 1.0,
+            top_db: Some(100.0),
+        },
+        norm: None,
+        norm_eps: 0.0,
+    };
+    let e = Engine::new(cfg).unwrap();
+    let mut w = e.worker();
+    let x: Vec<f32> = (0..1024)
+        .map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5)
+        .collect();
+    let mut out = vec![0.0f32; 128];
+    let n = 20000;
+    let t = Instant::now();
+    for _ in 0..n {
+        e.frame(&mut w, &x, &mut out);
+    }
+    println!(
+        "frame: {:.2} us",
+        t.elapsed().as_secs_f64() / n as f64 * 1e6
+    );
+    let k = ResampleKernel::new(32000, 16000, 6, 0.99).unwrap();
+    let sig: Vec<f32> = (0..64000)
+        .map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5)
+        .collect();
+    let t = Instant::now();
+    for _ in 0..200 {
+        std::hint::black_box(resample_full(&k, &sig));
+    }
+    println!(
+        "resample 64000: {:.1} us",
+        t.elapsed().as_secs_f64() / 200.0 * 1e6
+    );
+    let mut planner = realfft::RealFftPlanner::<f64>::new();
+    let fft = planner.plan_fft_forward(1024);
+    let mut a = fft.make_input_vec();
+    let mut b = fft.make_output_vec();
+    let mut s = fft.make_scratch_vec();
+    let t = Instant::now();
+    for _ in 0..n {
+        fft.process_with_scratch(&mut a, &mut b, &mut s).unwrap();
+    }
+    println!(
+        "fft f64: {:.2} us",
+        t.elapsed().as_secs_f64() / n as f64 * 1e6
+    );
+    let mut planner = realfft::RealFftPlanner::<f32>::new();
+    let fft = planner.plan_fft_forward(1024);
+    let mut a = fft.make_input_vec();
+    let mut b = fft.make_output_vec();
+    let mut s = fft.make_scratch_vec();
+    let t = Instant::now();
+    for _ in 0..n {
+        fft.process_with_scratch(&mut a, &mut b, &mut s).unwrap();
+    }
+    println!(
+        "fft f32: {:.2} us",
+        t.elapsed().as_secs_f64() / n as f64 * 1e6
+    );
+    let v: Vec<f64> = (0..128).map(|i| 1e-3 * (i + 1) as f64).collect();
+    let t = Instant::now();
+    let mut acc = 0.0;
+    for _ in 0..n {
+        for x in &v {
+            acc += std::hint::black_box(*x).log10();
+        }
+    }
+    println!(
+        "128 log10: {:.2} us ({acc})",
+        t.elapsed().as_secs_f64() / n as f64 * 1e6
+    );
+}

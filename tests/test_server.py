@@ -1,0 +1,399 @@
+"""The policy server against a real uvicorn on 127.0.0.1 with real HTTP and WebSocket clients.
+
+The bundle is P's real PolicyNet (tiny config, random weights) exported by ht_service.export, so
+"served == torch" compares the whole chain: JPEG decode + preprocessing, the Rust frontend, the
+three ONNX graphs and the de-normalisation, against the torch model on the same observation.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+websockets = pytest.importorskip("websockets")
+
+from ht_service import wire  # noqa: E402
+from ht_service.episodes import EpisodeReader  # noqa: E402
+from ht_service.frontend import FrontendConfig, spectrogram  # noqa: E402
+from ht_service.imaging import ImageSpec, preprocess  # noqa: E402
+from ht_service.runtime import select_frame_indices  # noqa: E402
+from ht_service.server.app import create_app  # noqa: E402
+from ht_service.server.settings import Settings  # noqa: E402
+from ht_service.server.testing import (  # noqa: E402
+    episode_messages,
+    make_tiny_bundle,
+    serve_in_thread,
+    wait_ready,
+)
+from ht_service.synthetic import write_synthetic_dataset  # noqa: E402
+
+TOKEN = "s3cret-token-for-tests"
+MSGPACK = {"content-type": "application/msgpack"}
+
+
+@pytest.fixture(scope="module")
+def episodes(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    return write_synthetic_dataset(tmp_path_factory.mktemp("eps"), 2, seed=3)
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory: pytest.TempPathFactory, episodes: list[Path]):
+    return make_tiny_bundle(tmp_path_factory.mktemp("b") / "bundle", episodes[:1], seed=1)
+
+
+@pytest.fixture(scope="module")
+def server(bundle):
+    app = create_app(Settings(bundle=bundle[3], max_message_bytes=1 << 20))
+    with serve_in_thread(app) as url:
+        wait_ready(url)
+        yield url
+
+
+def _observation(reader: EpisodeReader, step: int):
+    t_obs = float(reader.frame_times_s[reader.frame_index_at(reader.step_times_s[step])])
+    idx = select_frame_indices(reader.frame_times_s, t_obs, [-45, -30, -15, 0], 30.0)
+    end = reader.sample_at_time(t_obs)
+    return t_obs, idx, end
+
+
+def _torch_actions(bundle, reader: EpisodeReader, idx: list[int], end: int) -> np.ndarray:
+    net, cfg, norm, path = bundle
+    manifest = json.loads((path / "manifest.json").read_text())
+    fc = FrontendConfig.from_dict(manifest["frontend"])
+    spec_img = ImageSpec.from_dict(manifest["image"])
+    images = np.stack([preprocess(reader.frame(i), spec_img) for i in idx])[None]
+    spec = spectrogram(reader.audio[:end], reader.meta["audio_rate_hz"], fc)[None]
+    with torch.no_grad():
+        out = net(torch.from_numpy(images), torch.from_numpy(spec)).numpy()[0]
+    return out * norm.action_std + norm.action_mean
+
+
+def _ws_url(url: str) -> str:
+    return url.replace("http://", "ws://") + "/v1/stream"
+
+
+def _hello(**kw) -> bytes:
+    msg = {
+        "type": "hello",
+        "protocol": 1,
+        "audio_channels": 4,
+        "audio_rate_hz": 32000,
+        "audio_dtype": "int16",
+        "camera_rate_hz": 30.0,
+    }
+    msg.update(kw)
+    return wire.pack(msg)
+
+
+async def _expect_close(ws) -> tuple[int, str]:
+    try:
+        while True:
+            await asyncio.wait_for(ws.recv(), 10)
+    except websockets.ConnectionClosed as exc:
+        assert exc.rcvd is not None
+        return exc.rcvd.code, exc.rcvd.reason
+
+
+def test_health_ready_model(server, bundle):
+    assert httpx.get(server + "/healthz").json() == {"status": "ok"}
+    ready = httpx.get(server + "/readyz").json()
+    assert ready["ready"] is True and ready["default_bundle"] is False
+    model = httpx.get(server + "/v1/model").json()
+    assert model["horizon"] == 8 and model["frame_offsets"] == [-45, -30, -15, 0]
+    assert model["serving"]["default_bundle"] is False
+    assert model["serving"]["bundle_id"] == ready["bundle_id"]
+    assert model["frontend"]["norm_mean"] is not None  # the training normalisation travels
+
+
+def test_streamed_equals_act_equals_torch(server, bundle, episodes):
+    reader = EpisodeReader(episodes[0])
+    t_obs, idx, end = _observation(reader, 50)
+    ref = _torch_actions(bundle, reader, idx, end)
+
+    body = {
+        "audio": reader.audio[:end],
+        "audio_rate_hz": reader.meta["audio_rate_hz"],
+        "frames": [reader.jpeg(i) for i in idx],
+        "observation_time": t_obs,
+        "request_id": "r-1",
+    }
+    r = httpx.post(server + "/v1/act", content=wire.pack(body), headers=MSGPACK)
+    assert r.status_code == 200, r.text
+    single = wire.unpack(r.content)
+    assert single["request_id"] == "r-1" and single["observation_time"] == t_obs
+    assert single["actions"].shape == (8, 6) and single["actions"].dtype == np.float32
+    assert set(single["timings"]) >= {"queue_ms", "compute_ms", "total_ms", "vision_ms"}
+    np.testing.assert_allclose(single["actions"], ref, atol=1e-5, rtol=0)
+    assert np.abs(ref).max() > 1e-4  # not a trivially zero output
+
+    # the same observation as JSON over multipart (raw PCM + JPEG parts)
+    files = {
+        "meta": (
+            None,
+            json.dumps({"audio_rate_hz": 32000, "audio_channels": 4, "audio_dtype": "int16"}),
+        ),
+        "audio": ("a.pcm", reader.audio[:end].tobytes(), "application/octet-stream"),
+    }
+    for k, i in enumerate(idx):
+        files[f"frame{k}"] = (f"f{k}.jpg", reader.jpeg(i), "image/jpeg")
+    r = httpx.post(server + "/v1/act", files=files)
+    assert r.status_code == 200, r.text
+    np.testing.assert_allclose(np.asarray(r.json()["actions"]), ref, atol=1e-5, rtol=0)
+
+    async def stream() -> dict:
+        async with websockets.connect(_ws_url(server)) as ws:
+            await ws.send(_hello(robot_id="test-robot"))
+            welcome = wire.unpack(await ws.recv())
+            assert welcome["type"] == "welcome" and welcome["horizon"] == 8
+            for msg in episode_messages(reader, t_obs):
+                await ws.send(wire.pack(msg))
+            await ws.send(wire.pack({"type": "act", "request_id": 41, "observation_time": t_obs}))
+            chunk = wire.unpack(await asyncio.wait_for(ws.recv(), 20))
+            # a second request at the same time: every frame now comes from the cache
+            await ws.send(wire.pack({"type": "act", "request_id": 42, "observation_time": t_obs}))
+            again = wire.unpack(await asyncio.wait_for(ws.recv(), 20))
+            await ws.send(wire.pack({"type": "bye"}))
+            code, _ = await _expect_close(ws)
+            assert code == 1000
+            return {"chunk": chunk, "again": again}
+
+    res = asyncio.run(stream())
+    chunk = res["chunk"]
+    assert chunk["type"] == "chunk", chunk
+    assert chunk["request_id"] == 41 and chunk["observation_time"] == t_obs
+    assert chunk["frame_times"] == [float(reader.frame_times_s[i]) for i in idx]
+    assert chunk["audio_end_sample"] == reader.first_sample_counter + end
+    np.testing.assert_allclose(chunk["actions"], single["actions"], atol=1e-6, rtol=0)
+    again = res["again"]
+    assert again["timings"]["frames_cached"] == 4 and again["timings"]["frames_encoded"] == 0
+    np.testing.assert_allclose(again["actions"], chunk["actions"], atol=1e-6, rtol=0)
+
+
+def test_tick_mode_chunks_follow_the_audio_clock(server, episodes):
+    reader = EpisodeReader(episodes[1])
+    t_end = float(reader.step_times_s[40])
+
+    async def run() -> list[dict]:
+        chunks = []
+        async with websockets.connect(_ws_url(server)) as ws:
+            await ws.send(_hello(mode="tick", h=2))
+            assert wire.unpack(await ws.recv())["h"] == 2
+            for msg in episode_messages(reader, t_end):
+                await ws.send(wire.pack(msg))
+                await asyncio.sleep(0.002)  # a live-ish pace, lets chunks come back
+            await ws.send(wire.pack({"type": "bye"}))
+            try:
+                while True:
+                    m = wire.unpack(await asyncio.wait_for(ws.recv(), 10))
+                    if m["type"] == "chunk":
+                        chunks.append(m)
+            except websockets.ConnectionClosed:
+                pass
+        return chunks
+
+    chunks = asyncio.run(run())
+    assert len(chunks) >= 5
+    ticks = [c["tick"] for c in chunks]
+    assert ticks == sorted(ticks) and len(set(ticks)) == len(ticks)
+    t0 = chunks[0]["observation_time"] - chunks[0]["tick"] * 2 / 30.0
+    for c in chunks:
+        assert c["request_id"] is None
+        assert c["observation_time"] == pytest.approx(t0 + c["tick"] * 2 / 30.0, abs=1e-9)
+        assert c["actions"].shape == (8, 6)
+    # skipped ticks are accounted for: every tick up to the last is either sent or counted
+    last = chunks[-1]["tick"]
+    assert len(chunks) + sum(c["skipped_ticks"] for c in chunks) >= last - chunks[0]["tick"]
+
+
+def test_bad_messages_are_refused_and_the_server_keeps_serving(server):
+    async def one(messages: list, hello: bytes | None = None) -> tuple[int, str]:
+        async with websockets.connect(_ws_url(server), max_size=None) as ws:
+            await ws.send(hello if hello is not None else _hello())
+            if hello is None or b"welcome" not in hello:
+                first = await asyncio.wait_for(ws.recv(), 10) if hello is None else None
+                if first is not None:
+                    assert wire.unpack(first)["type"] == "welcome"
+            for m in messages:
+                await ws.send(m)
+            return await _expect_close(ws)
+
+    async def run() -> dict:
+        out = {}
+        out["text"] = await one(["not binary"])
+        out["garbage"] = await one([b"\xc1\xc1\xc1"])
+        out["unknown"] = await one([wire.pack({"type": "launch_missiles"})])
+        out["bad_dtype"] = await one(
+            [wire.pack({"type": "audio", "first_sample_index": 0, "capture_time": 0.0,
+                        "samples": {"__nd__": ["object", [2, 4], b"x" * 8]}})]
+        )  # fmt: skip
+        out["pcm_size"] = await one(
+            [wire.pack({"type": "audio", "first_sample_index": 0, "capture_time": 0.0,
+                        "pcm": b"\x00" * 7})]
+        )  # fmt: skip
+        out["backwards"] = await one(
+            [
+                wire.pack({"type": "audio", "first_sample_index": 1000, "capture_time": 0.0,
+                           "pcm": b"\x00" * 800}),
+                wire.pack({"type": "audio", "first_sample_index": 10, "capture_time": 0.1,
+                           "pcm": b"\x00" * 800}),
+            ]
+        )  # fmt: skip
+        out["bad_jpeg"] = await one(
+            [wire.pack({"type": "frame", "capture_time": 0.0, "jpeg": b"\xff\xd8garbage"})]
+        )
+        out["oversized"] = await one([b"\x00" * ((1 << 20) + 10)])
+        out["second_hello"] = await one([_hello()])
+        out["bad_hello"] = await one([], hello=_hello(audio_rate_hz=5))
+        out["hello_not_first"] = await one([], hello=wire.pack({"type": "act"}))
+        return out
+
+    res = asyncio.run(run())
+    assert res["text"][0] == 1003
+    assert res["garbage"][0] == 4400 and "msgpack" in res["garbage"][1]
+    assert res["unknown"][0] == 4400 and "launch_missiles" in res["unknown"][1]
+    assert res["bad_dtype"][0] == 4400 and "object" in res["bad_dtype"][1]
+    assert res["pcm_size"][0] == 4400 and "multiple" in res["pcm_size"][1]
+    assert res["backwards"][0] == 4400 and "backwards" in res["backwards"][1]
+    assert res["bad_jpeg"][0] == 4400 and "image" in res["bad_jpeg"][1]
+    assert res["oversized"][0] == 1009
+    assert res["second_hello"][0] == 4409
+    assert res["bad_hello"][0] == 4422 and "audio_rate_hz" in res["bad_hello"][1]
+    assert res["hello_not_first"][0] == 4409
+
+    # HTTP: JSON errors naming the problem, never a traceback
+    r = httpx.post(server + "/v1/act", content=b"\x00" * ((1 << 20) + 1), headers=MSGPACK)
+    assert r.status_code == 413 and r.json()["error"]["code"] == "too_large"
+    r = httpx.post(server + "/v1/act", content=b"\xc1", headers=MSGPACK)
+    assert r.status_code == 400 and r.json()["error"]["code"] == "bad_msgpack"
+    r = httpx.post(server + "/v1/act", content=b"{}", headers={"content-type": "text/plain"})
+    assert r.status_code == 415
+    body = wire.pack({"audio_rate_hz": 32000, "audio": np.zeros((100, 4), np.int16), "frames": []})
+    r = httpx.post(server + "/v1/act", content=body, headers=MSGPACK)
+    assert r.status_code == 422 and r.json()["error"]["field"] == "frames"
+    assert "Traceback" not in r.text
+    import msgpack  # a hand-made message with a dtype our own packer refuses to write
+
+    body = msgpack.packb(
+        {"audio_rate_hz": 32000, "audio": {"__nd__": ["complex64", [100, 4], b"\0" * 3200]}}
+    )
+    r = httpx.post(server + "/v1/act", content=body, headers=MSGPACK)
+    assert r.status_code == 400 and "complex" in r.json()["error"]["message"]
+    r = httpx.get(server + "/v1/nothing")
+    assert r.status_code == 404 and r.json()["error"]["code"] == "not_found"
+
+    # still serving
+    assert httpx.get(server + "/healthz").status_code == 200
+    assert httpx.get(server + "/readyz").status_code == 200
+    metrics = httpx.get(server + "/metrics").text
+    assert 'ht_errors_total{kind="ws_close_4400"}' in metrics
+    assert "ht_compute_seconds_bucket" in metrics and "ht_sessions" in metrics
+
+
+def test_token_is_enforced(bundle):
+    app = create_app(Settings(bundle=bundle[3], token=TOKEN))
+    with serve_in_thread(app) as url:
+        wait_ready(url, token=TOKEN)
+        assert httpx.get(url + "/healthz").status_code == 200  # liveness stays open
+        for path in ("/readyz", "/metrics", "/v1/model"):
+            r = httpx.get(url + path)
+            assert r.status_code == 401, path
+            assert r.json()["error"]["code"] == "unauthorized"
+            assert r.headers["www-authenticate"] == "Bearer"
+            bad = httpx.get(url + path, headers={"Authorization": "Bearer wrong-token-xx"})
+            assert bad.status_code == 401
+            ok = httpx.get(url + path, headers={"Authorization": f"Bearer {TOKEN}"})
+            assert ok.status_code == 200, path
+        assert httpx.post(url + "/v1/act", content=b"", headers=MSGPACK).status_code == 401
+
+        async def ws_cases() -> dict:
+            out = {}
+            async with websockets.connect(_ws_url(url)) as ws:
+                await ws.send(_hello())
+                out["none"] = await _expect_close(ws)
+            async with websockets.connect(
+                _ws_url(url), additional_headers={"Authorization": "Bearer nope-nope-nope"}
+            ) as ws:
+                out["bad_header"] = await _expect_close(ws)
+            async with websockets.connect(_ws_url(url)) as ws:
+                await ws.send(_hello(token=TOKEN))
+                out["hello_token"] = wire.unpack(await ws.recv())["type"]
+            async with websockets.connect(
+                _ws_url(url), additional_headers={"Authorization": f"Bearer {TOKEN}"}
+            ) as ws:
+                await ws.send(_hello())
+                out["header_token"] = wire.unpack(await ws.recv())["type"]
+            return out
+
+        res = asyncio.run(ws_cases())
+        assert res["none"][0] == 4401 and res["bad_header"][0] == 4401
+        assert res["hello_token"] == "welcome" and res["header_token"] == "welcome"
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_non_loopback_bind_without_token_is_refused(bundle):
+    from ht_service.server.app import ServiceState
+
+    state = ServiceState(Settings(bundle=bundle[3], host="0.0.0.0"))
+    with pytest.raises(RuntimeError, match="without a token"):
+        state.check_bind()
+    ServiceState(Settings(bundle=bundle[3], host="0.0.0.0", token=TOKEN)).check_bind()
+    ServiceState(Settings(bundle=bundle[3], host="0.0.0.0", allow_remote=True)).check_bind()
+    ServiceState(Settings(bundle=bundle[3], host="127.0.0.1")).check_bind()
+    # and the app refuses to start under uvicorn with such a bind
+    app = create_app(Settings(bundle=bundle[3], host="0.0.0.0"))
+    with pytest.raises(RuntimeError), serve_in_thread(app, timeout_s=10):
+        pass
+
+
+def test_slow_model_does_not_block_liveness(bundle, episodes):
+    app = create_app(Settings(bundle=bundle[3], debug_infer_delay_s=1.5))
+    reader = EpisodeReader(episodes[0])
+    t_obs, idx, end = _observation(reader, 30)
+    body = wire.pack(
+        {"audio": reader.audio[:end], "audio_rate_hz": 32000,
+         "frames": [reader.jpeg(i) for i in idx]}
+    )  # fmt: skip
+    with serve_in_thread(app) as url:
+        wait_ready(url, timeout_s=30)
+
+        async def run() -> tuple[float, list[float], int]:
+            async with httpx.AsyncClient(base_url=url, timeout=30) as client:
+                t0 = time.perf_counter()
+                act = asyncio.ensure_future(client.post("/v1/act", content=body, headers=MSGPACK))
+                await asyncio.sleep(0.2)  # the act is now sleeping inside the worker
+                lat = []
+                for _ in range(5):
+                    t = time.perf_counter()
+                    r = await client.get("/healthz")
+                    assert r.status_code == 200
+                    lat.append(time.perf_counter() - t)
+                resp = await act
+                return time.perf_counter() - t0, lat, resp.status_code
+
+        total, lat, status = asyncio.run(run())
+        assert status == 200
+        assert total >= 1.5  # the act really was slow
+        assert max(lat) < 0.5, lat  # liveness answered while it ran
+
+
+def test_serves_default_bundle_without_configuration(monkeypatch):
+    from ht_service.bundle import DEFAULT_BUNDLE_DIR
+
+    if not (DEFAULT_BUNDLE_DIR / "manifest.json").is_file():
+        pytest.skip("default bundle not built yet (ht bundle build-default)")
+    monkeypatch.delenv("HT_BUNDLE", raising=False)
+    app = create_app(Settings())
+    with serve_in_thread(app) as url:
+        ready = wait_ready(url)
+        assert ready["default_bundle"] is True
+        model = httpx.get(url + "/v1/model").json()
+        assert model["serving"]["default_bundle"] is True
+        assert "default" in model["serving"]["default_bundle_note"]
+        assert model["training"]["default_bundle"] is True

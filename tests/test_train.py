@@ -1,0 +1,181 @@
+"""Dataset samples, behaviour-cloning training, resume, variants, BYOL-A and t-SNE (tiny config)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+frontend = pytest.importorskip("ht_service.frontend")
+
+from ht_service.episodes import EpisodeReader  # noqa: E402
+from ht_service.policy.config import VARIANTS, ByolConfig, ModelConfig, TrainConfig  # noqa: E402
+from ht_service.policy.dataset import (  # noqa: E402
+    StepDataset,
+    apply_audio_normalization,
+    compute_normalization,
+    frame_indices_for_steps,
+    load_episode_data,
+    make_frontend_config,
+    split_episodes,
+)
+from ht_service.policy.run import load_run  # noqa: E402
+from ht_service.policy.train import train  # noqa: E402
+from ht_service.synthetic import write_synthetic_dataset  # noqa: E402
+
+torch.set_num_threads(2)
+
+# tiny, fast, deterministic: no augmentation unless a test asks for it
+TCFG = TrainConfig.tiny(epochs=1, batch_size=32, aug_p=0.0, num_threads=2)
+
+
+@pytest.fixture(scope="module")
+def episodes(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    d = tmp_path_factory.mktemp("episodes")
+    write_synthetic_dataset(d, 4, seed=5, n_steps=40, mic_latency_s=0.05)
+    return d
+
+
+def test_frame_offsets_repeat_the_first_frame() -> None:
+    ft = np.arange(100) / 30.0
+    cur, idx = frame_indices_for_steps(ft, ft + 0.001, (-45, -30, -15, 0), 30.0)
+    np.testing.assert_array_equal(cur, np.arange(100))
+    np.testing.assert_array_equal(idx[60], [15, 30, 45, 60])
+    np.testing.assert_array_equal(idx[20], [0, 0, 5, 20])
+    np.testing.assert_array_equal(idx[0], [0, 0, 0, 0])
+    # a dropped frame: the nearest captured frame stands in
+    ft2 = np.delete(ft, 30)
+    _, idx2 = frame_indices_for_steps(ft2, ft2, (-30, 0), 30.0)
+    assert ft2[idx2[59, 0]] == pytest.approx(ft[30], abs=1.01 / 30)
+
+
+def test_samples_match_episode_timing(episodes: Path) -> None:
+    cfg = ModelConfig.tiny()
+    fcfg = make_frontend_config(cfg, {"adc_bias": 2061, "adc_scale": 2400})
+    path = episodes / "ep_0000.h5"
+    e = load_episode_data(path, cfg, fcfg)
+    with EpisodeReader(path) as r:
+        t = 25
+        f = r.frame_index_at(r.step_times_s[t])
+        assert e.frame_idx[t].tolist() == [0, 0, 10, 25]
+        assert e.audio_end[t] == r.sample_at_time(r.frame_times_s[f] + 0.05)
+        raw = frontend.spectrogram_batch(
+            r.audio, 32000, fcfg.without_normalization(), [e.audio_end[t]]
+        )
+        np.testing.assert_allclose(e.raw_spec[t], raw[0], rtol=1e-6)
+        actions = r.actions
+    norm = compute_normalization([e], TCFG, fcfg)
+    np.testing.assert_allclose(norm.action_mean, actions.mean(axis=0))
+    assert norm.audio_mean.shape == (fcfg.n_bins,)
+    apply_audio_normalization([e], norm, fcfg)
+    ds = StepDataset([e], cfg, norm, TCFG)
+    b = ds.batch(np.array([t, 39]))
+    assert b["images"].shape == (2, 4, 3, 64, 64) and b["images"].max() > 100
+    np.testing.assert_allclose(b["target"][0].numpy(), norm.normalize_actions(actions[25:33]), 1e-5)
+    np.testing.assert_array_equal(b["mask"][1].numpy(), [1, 0, 0, 0, 0, 0, 0, 0])
+    # the normalised features are what the frontend produces with the saved normalisation
+    ref = frontend.spectrogram_batch(
+        EpisodeReader(path).audio, 32000, frontend.FrontendConfig.from_dict(norm.frontend),
+        [e.audio_end[t]],
+    )  # fmt: skip
+    np.testing.assert_allclose(b["spec"][0].numpy(), ref[0], rtol=1e-4, atol=1e-4)
+    assert split_episodes(["a", "b", "c", "d", "e"], 0.2, 0) == split_episodes(
+        ["e", "d", "c", "b", "a"], 0.2, 0
+    )
+
+
+def test_loss_falls_and_tiny_model_fits(episodes: Path, tmp_path: Path) -> None:
+    cfg = ModelConfig.tiny(dropout=0.0)
+    tcfg = TrainConfig.tiny(epochs=25, batch_size=16, lr=3e-3, val_fraction=0.25,
+                            aug_p=0.0, num_threads=2)  # fmt: skip
+    rec = train(episodes, tmp_path / "run", cfg, tcfg, progress=False)
+    rows = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 25 and rec["stopped"] == "epochs"
+    assert rows[-1]["train_loss"] < 0.1 * rows[0]["train_loss"]
+    assert (tmp_path / "run" / "loss.png").stat().st_size > 1000
+    # the fit is close on the training episodes, in robot units
+    net, cfg2, norm = load_run(tmp_path / "run")
+    assert cfg2 == cfg
+    split = json.loads((tmp_path / "run" / "config.json").read_text())["split"]
+    fcfg = frontend.FrontendConfig.from_dict(norm.frontend).without_normalization()
+    data = [load_episode_data(episodes / n, cfg, fcfg) for n in split["train"]]
+    apply_audio_normalization(data, norm, fcfg)
+    ds = StepDataset(data, cfg, norm, tcfg)
+    b = ds.batch(np.arange(len(ds)))
+    with torch.no_grad():
+        pred = norm.denormalize_actions(net(b["images"], b["spec"])[:, 0].numpy())
+    truth = np.concatenate([d.actions for d in data])
+    err = np.abs(pred - truth)
+    assert err[:, :3].mean() < 0.001  # metres; actions are 5 mm steps
+    # the phase (descend vs slide) is right almost everywhere: it needs the audio
+    assert np.mean((pred[:, 2] < -0.0025) == (truth[:, 2] < -0.0025)) > 0.9
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_each_variant_trains_one_epoch(variant: str, episodes: Path, tmp_path: Path) -> None:
+    rec = train(episodes, tmp_path / variant, ModelConfig.tiny(variant), TCFG, progress=False)
+    assert rec["variant"] == variant and rec["epochs_completed"] == 1
+    assert np.isfinite(rec["final_train_loss"]) and np.isfinite(rec["best_val_loss"])
+    net, cfg, norm = load_run(tmp_path / variant)
+    assert cfg.variant == variant and (net.audio_encoder is None) == (variant == "vision_only")
+    n_bins = json.loads((tmp_path / variant / "normalization.json").read_text())["audio_mean"]
+    assert (n_bins is None) == (variant == "vision_only")
+
+
+def test_resume_continues_where_it_stopped(episodes: Path, tmp_path: Path) -> None:
+    tcfg = TrainConfig.tiny(epochs=3, batch_size=32, aug_p=0.5, num_threads=2)
+    cfg = ModelConfig.tiny()
+    train(episodes, tmp_path / "full", cfg, tcfg, progress=False)
+    rec = train(episodes, tmp_path / "cut", cfg, tcfg, progress=False, stop_after_epochs=1)
+    assert rec["stopped"] == "interrupted"
+    assert len((tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()) == 1
+    rec = train(episodes, tmp_path / "cut", resume=True, progress=False)
+    assert rec["epochs_completed"] == 3
+    a = torch.load(tmp_path / "full" / "last.pt", weights_only=True)
+    b = torch.load(tmp_path / "cut" / "last.pt", weights_only=True)
+    for k in a["model"]:
+        torch.testing.assert_close(a["model"][k], b["model"][k], rtol=0, atol=0)
+    la = [json.loads(x)["train_loss"] for x in (tmp_path / "full" / "metrics.jsonl").open()]
+    lb = [json.loads(x)["train_loss"] for x in (tmp_path / "cut" / "metrics.jsonl").open()]
+    assert la == lb and len(la) == 3
+
+
+def test_byola_pretraining_feeds_the_byola_variant(episodes: Path, tmp_path: Path) -> None:
+    from ht_service.policy.byola import pretrain_byola
+
+    rec = pretrain_byola(episodes, tmp_path / "byola", ByolConfig.tiny(epochs=1), progress=False)
+    assert rec["windows"] == 160 and np.isfinite(rec["final_loss"])
+    sd = torch.load(tmp_path / "byola" / "byola.pt", weights_only=True)["state_dict"]
+    run = train(
+        episodes,
+        tmp_path / "run",
+        ModelConfig.tiny("byola"),
+        TCFG,
+        byola=tmp_path / "byola" / "byola.pt",
+        progress=False,
+    )
+    assert run["pretrained"]["audio"] == "BYOL-A from byola.pt"
+    assert sd["features.0.weight"].shape == (8, 1, 3, 3)
+
+
+def test_cli_train_and_tsne(episodes: Path, tmp_path: Path) -> None:
+    from ht_service.cli import main
+    from ht_service.policy.tsne import tsne_figure
+
+    run = tmp_path / "run"
+    argv = ["train", "--episodes", str(episodes), "--out", str(run), "--config", "tiny",
+            "--epochs", "1", "--threads", "2", "--no-progress"]  # fmt: skip
+    assert main(argv) == 0
+    for name in ("model.pt", "last.pt", "config.json", "normalization.json", "metrics.jsonl",
+                 "training.json", "loss.png"):  # fmt: skip
+        assert (run / name).exists(), name
+    assert main(["policy", "tsne", "--run", str(run), "--episodes", str(episodes),
+                 "--out", str(tmp_path / "tsne.png"), "--stride", "2"]) == 0  # fmt: skip
+    assert (tmp_path / "tsne.png").stat().st_size > 1000
+    a = tsne_figure(run, episodes, tmp_path / "a.png", step_stride=2)
+    b = tsne_figure(run, episodes, tmp_path / "b.png", step_stride=2)
+    assert a["points"] == 80 and a["settings"] == ["train_a", "train_b"]
+    np.testing.assert_allclose(a["embedding"], b["embedding"])  # deterministic
