@@ -19,7 +19,9 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -261,6 +263,8 @@ def cmd_record(args: argparse.Namespace) -> int:
     from client.safety import SafetyStopError
     from client.teleop import KEY_HELP, make_teleop
 
+    if args.arm == "sim":
+        args.realtime = True  # a person is driving: simulated time must follow the wall clock
     rig = build_rig(args)
     safety = _safety(rig)
     teleop = make_teleop(args.teleop)
@@ -357,8 +361,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _terminate(signum: int, frame: Any) -> None:
+    # SIGTERM takes the same path as Ctrl-C: the arm is stopped and the recording kept.
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _terminate)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",

@@ -11,8 +11,9 @@ control step at ``t_obs + (i + 1) * dt``. The executor ticks every dt on its clo
    safety watchdog hold the arm;
 4. once h fresh actions of the current chunk have run, it requests the next chunk with the
    current time as the observation time, and keeps running the current chunk's later actions
-   until the reply arrives. So H must cover the latency: H >= h + ceil(latency / dt); the
-   executor measures the round trip and warns when H is too short.
+   until the reply arrives. H must leave h fresh actions after the round trip,
+   H >= h + ceil(latency / dt) (`min_horizon`; warned when not), and bridges the round trip
+   without the arm holding once H >= h + 2 ceil(latency / dt) - 2 (`bridge_horizon`).
 
 Time comes only from the `Clock`, so with `ManualClock` the tests are exact, and with the
 simulator's clock a simulated episode behaves like a real one.
@@ -72,6 +73,9 @@ class ChunkSource(Protocol):
     def wait(self, timeout_s: float) -> bool:
         """Block (wall time) until a reply is ready or the timeout passes; True if one is."""
 
+    # Optional: ``take_failed() -> list[request_id]``, requests the server answered with an
+    # error; the executor then asks again at once instead of waiting for request_timeout_s.
+
 
 class LocalPolicy:
     """An in-process ChunkSource: `fn(observation_time_s) -> (H, 6)` with a fixed latency on
@@ -116,6 +120,7 @@ class ExecutorStats:
     stale_replies: int = 0
     requests: int = 0
     request_timeouts: int = 0
+    request_errors: int = 0  # requests the server answered with an error (asked again)
     starved_ticks: int = 0  # ticks with no action although one was expected
     horizon_short: bool = False
     latencies_s: collections.deque = field(default_factory=lambda: collections.deque(maxlen=100))
@@ -148,8 +153,18 @@ class TickInfo:
 
 
 def min_horizon(h: int, latency_s: float, dt_s: float) -> int:
-    """The smallest H that lets h fresh actions run after a round trip of `latency_s`."""
+    """DESIGN.md's rule, H >= h + ceil(latency / dt): enough actions that h fresh ones are
+    left when a chunk arrives. Below it the policy cannot run as configured (warned)."""
     return int(h + math.ceil(max(latency_s, 0.0) / dt_s - 1e-9))
+
+
+def bridge_horizon(h: int, latency_s: float, dt_s: float) -> int:
+    """The H at which the current chunk also bridges the whole round trip to the next one, so
+    the arm never holds between chunks: the next request goes out after the h-th fresh action,
+    d = max(1, ceil(latency / dt)) ticks after the chunk arrived, and its reply comes d ticks
+    later, so the last index used is (d - 1) + h + (d - 1) - 1, i.e. H >= h + 2 d - 2."""
+    d = max(1, math.ceil(max(latency_s, 0.0) / dt_s - 1e-9))
+    return int(h + 2 * d - 2)
 
 
 class Executor:
@@ -163,12 +178,13 @@ class Executor:
         control_dt_s: float | None = None,
         request_timeout_s: float = 1.0,
         sync: bool = False,
-        sync_timeout_s: float = 5.0,
+        sync_timeout_s: float = 2.0,
         on_tick: Callable[[TickInfo], None] | None = None,
     ) -> None:
-        """`sync=True` (simulated clocks only): before each tick with a request outstanding,
-        wait (wall time, up to `sync_timeout_s`) for the reply, so the simulation does not run
-        ahead of a policy server and episodes are repeatable."""
+        """`sync=True` (simulated clocks only): when a request is outstanding, wait (wall time,
+        up to `sync_timeout_s`, once per request) for its reply before the next tick, so the
+        simulation does not run ahead of a policy server and episodes are repeatable: the
+        round trip then costs no simulated time."""
         if h < 1:
             raise ValueError(f"h must be >= 1, got {h}")
         self.safety = safety
@@ -189,7 +205,8 @@ class Executor:
         self._index = 0  # next action of the current chunk
         self._fresh = 0  # actions of the current chunk executed so far
         self._outstanding: tuple[int | str, float, float] | None = None  # id, t_obs, sent at
-        self._warned_horizon: int | None = None
+        self._warned_horizon: tuple[int, int] | None = None
+        self._sync_waited: int | str | None = None
         self._stop = threading.Event()
 
     # -- one control period ---------------------------------------------------------------
@@ -199,10 +216,21 @@ class Executor:
         stats = self.stats
         stats.ticks += 1
         stats.tick_times_s.append(now)
-        if self.sync and self._outstanding is not None:
-            self.policy.wait(self.sync_timeout_s)
+        out = self._outstanding
+        if self.sync and out is not None and self._sync_waited != out[0]:
+            # Once per request, and not while the link is down: a dead server must not stall
+            # the simulation (the watchdog then holds the arm, as on a robot).
+            self._sync_waited = out[0]
+            if getattr(self.policy, "connected", True):
+                self.policy.wait(self.sync_timeout_s)
         for reply in self.policy.poll():
             self._accept(reply, now)
+        take_failed = getattr(self.policy, "take_failed", None)
+        if take_failed is not None:
+            failed = take_failed()
+            if self._outstanding is not None and self._outstanding[0] in failed:
+                stats.request_errors += 1
+                self._outstanding = None  # asked again below, with this tick's observation
 
         state = self.safety.arm.state()
         action = requested = None
@@ -218,7 +246,7 @@ class Executor:
             if self._index < chunk.horizon and due <= now + self.dt / 2:
                 requested = np.asarray(chunk.actions[self._index], dtype=np.float64)
                 req_id, index = chunk.request_id, self._index
-                step = self.safety.step(requested)
+                step = self.safety.step(requested, now)
                 action = None if step.target is None else step.target.delta_ee
                 self._index += 1
                 self._fresh += 1
@@ -340,15 +368,21 @@ class Executor:
         if p95 is None:
             return
         needed = min_horizon(self.h, p95, self.dt)
+        bridged = bridge_horizon(self.h, p95, self.dt)
         self.stats.horizon_short = horizon < needed
-        if horizon < needed and self._warned_horizon != needed:
-            self._warned_horizon = needed
+        key = (needed, bridged)
+        if self._warned_horizon == key or horizon >= max(needed, bridged):
+            return
+        self._warned_horizon = key
+        if horizon < needed:
             log.warning(
                 "H = %d is too short for the measured latency (p95 %.1f ms at dt %.1f ms): "
-                "h = %d fresh actions need H >= %d; the arm will hold between chunks",
-                horizon,
-                p95 * 1e3,
-                self.dt * 1e3,
-                self.h,
-                needed,
-            )
+                "h = %d fresh actions need H >= %d; fewer run and the arm holds between chunks",
+                horizon, p95 * 1e3, self.dt * 1e3, self.h, needed,
+            )  # fmt: skip
+        else:
+            log.info(
+                "H = %d covers h = %d fresh actions at the measured latency (p95 %.1f ms) but "
+                "not the round trip: the arm holds between chunks (H >= %d would bridge it)",
+                horizon, self.h, p95 * 1e3, bridged,
+            )  # fmt: skip

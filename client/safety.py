@@ -201,8 +201,10 @@ class SafetyLayer:
     def intervention_count(self) -> int:
         return int(sum(self.interventions.values()))
 
-    def step(self, delta_ee: np.ndarray) -> SafetyStep:
-        """Check one action and command the arm with the result (or hold it)."""
+    def step(self, delta_ee: np.ndarray, now_s: float | None = None) -> SafetyStep:
+        """Check one action and command the arm with the result (or hold it). `now_s` is the
+        control tick's time (default: the clock's now); the watchdog deadline is one control
+        period after it."""
         with self._lock:
             if self.stopped:
                 raise SafetyStopError(f"safety layer stopped: {self.stop_reason}")
@@ -214,9 +216,8 @@ class SafetyLayer:
                     self.arm.command(result.target)
                     self.held = False
                     self._ref = _Reference(q=result.target.q, pose=result.target.ee_pose)
-                    self._deadline_s = (
-                        self.clock.now() + self.period_s + self.config.watchdog_grace_s
-                    )
+                    t = self.clock.now() if now_s is None else float(now_s)
+                    self._deadline_s = t + self.period_s + self.config.watchdog_grace_s
             except Exception as exc:
                 self._stop_locked(f"error while commanding the arm: {exc!r}")
                 raise SafetyStopError(f"safety layer stopped: {self.stop_reason}") from exc
@@ -236,7 +237,7 @@ class SafetyLayer:
                 raise SafetyStopError(f"safety layer stopped: {self.stop_reason}") from exc
             log.debug("hold: %s", reason)
 
-    def check_watchdog(self, now_s: float | None = None) -> bool:
+    def check_watchdog(self, now_s: float | None = None, extra_grace_s: float = 0.0) -> bool:
         """Hold the arm if the last action's period has run out with nothing fresh.
         Returns True when this call tripped the watchdog. Call it every control period (the
         executor does), or run `start_watchdog_thread` with a wall clock."""
@@ -244,7 +245,7 @@ class SafetyLayer:
             if self.stopped or self.held or self._deadline_s is None:
                 return False
             now = self.clock.now() if now_s is None else now_s
-            if now < self._deadline_s:
+            if now < self._deadline_s + extra_grace_s:
                 return False
             self.interventions["watchdog"] += 1
             log.warning(
@@ -264,13 +265,14 @@ class SafetyLayer:
         """Clean stop: hold, release the arm, refuse every later command. Idempotent."""
         with self._lock:
             if not self.stopped:
-                self._stop_locked(reason)
+                self._stop_locked(reason, error=False)
         self.stop_watchdog_thread()
 
     def start_watchdog_thread(self, poll_s: float | None = None) -> None:
         """Check the watchdog from a background thread, so a main loop that hangs (blocked on
         the network, a stuck source) still gets the arm held. Only meaningful with a wall
-        clock; simulated time is checked by the executor."""
+        clock; simulated time is checked by the executor. It holds within 0.75 of a period
+        after the deadline."""
         if self._watchdog_thread is not None:
             return
         interval = self.period_s / 4 if poll_s is None else poll_s
@@ -280,7 +282,9 @@ class SafetyLayer:
             while not self._watchdog_stop.wait(interval):
                 if self.stopped:
                     return
-                self.check_watchdog()
+                # Half a period of slack: the control loop's own tick, which is due exactly
+                # at the deadline, must not race this thread into a spurious hold.
+                self.check_watchdog(extra_grace_s=self.period_s / 2)
 
         self._watchdog_thread = threading.Thread(target=run, name="safety-watchdog", daemon=True)
         self._watchdog_thread.start()
@@ -298,7 +302,13 @@ class SafetyLayer:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        self.stop("context exit" if exc is None else f"exception: {exc!r}")
+        if exc is None:
+            self.stop("context exit")
+            return
+        with self._lock:
+            if not self.stopped:
+                self._stop_locked(f"exception: {exc!r}")
+        self.stop_watchdog_thread()
 
     # -- internals ------------------------------------------------------------------------
 
@@ -326,10 +336,13 @@ class SafetyLayer:
         self._ref = None  # the next action starts from where the arm actually is
         self._deadline_s = None
 
-    def _stop_locked(self, reason: str) -> None:
+    def _stop_locked(self, reason: str, error: bool = True) -> None:
         self.stopped = True
         self.stop_reason = reason
-        log.error("safety stop: %s", reason)
+        if error:
+            log.error("safety stop: %s", reason)
+        else:
+            log.info("safety stop: %s", reason)
         try:
             self.arm.stop()
         except Exception as exc:  # the arm is already failing; record and carry on stopping

@@ -9,7 +9,8 @@ The control loop never waits on the network: `send_audio`, `send_frame` and `req
   session needs: the `hello`, the recent audio (the model's audio window plus a margin) and
   frames (the oldest frame offset plus a margin), then the latest unanswered `act`;
 - delivers a `chunk` only when it answers the latest request: a reply to an older request is
-  counted as stale and never reaches the executor;
+  counted as stale and never reaches the executor; an `error` for the latest request fails it
+  (`take_failed`), so the executor asks again at its next tick;
 - measures each request's round trip (wall clock) and keeps the server's timings;
 - treats close codes that mean "this client is wrong" (4400, 4401, 4409, 4422, 1003, 1009) as
   fatal: no reconnect loop against a server that will refuse again; `fatal_error` says why.
@@ -39,7 +40,6 @@ log = logging.getLogger(__name__)
 
 PROTOCOL_VERSION = 1
 FATAL_CLOSE_CODES = frozenset({1003, 1009, 4400, 4401, 4409, 4422})
-RETRYABLE_ERRORS = frozenset({"no_audio", "no_frames", "busy", "inference_failed"})
 AUDIO_DTYPES = ("int16", "uint16", "int32", "float32")
 
 
@@ -80,7 +80,6 @@ class _Request:
     request_id: int
     observation_time_s: float
     sent_wall_s: float | None = None
-    retries: int = 0
     answered: bool = False
 
 
@@ -93,6 +92,13 @@ def _websockets_connect():
 def _close_code(exc: BaseException) -> int | None:
     rcvd = getattr(exc, "rcvd", None)
     return getattr(rcvd, "code", None)
+
+
+def _refused_upgrade(exc: BaseException) -> int | None:
+    """HTTP status of a refused WebSocket upgrade (401/403: the token; 404: a wrong URL)."""
+    response = getattr(exc, "response", None)
+    status = getattr(response, "status_code", None)
+    return int(status) if status in (400, 401, 403, 404) else None
 
 
 def _close_reason(exc: BaseException) -> str:
@@ -120,8 +126,8 @@ class StreamClient:
         backoff_max_s: float = 2.0,
         connect_timeout_s: float = 5.0,
         history_margin_s: float = 0.5,
+        keepalive_s: float = 1.0,
         max_message_bytes: int = 4 * 1024 * 1024,
-        act_retry_limit: int = 3,
     ) -> None:
         if not url.startswith(("ws://", "wss://")):
             raise ValueError(f"url must start with ws:// or wss://, got {url!r}")
@@ -155,8 +161,10 @@ class StreamClient:
         self.backoff_max_s = float(backoff_max_s)
         self.connect_timeout_s = float(connect_timeout_s)
         self.history_margin_s = float(history_margin_s)
+        if not keepalive_s > 0:
+            raise ValueError(f"keepalive_s must be positive, got {keepalive_s}")
+        self.keepalive_s = float(keepalive_s)
         self.max_message_bytes = int(max_message_bytes)
-        self.act_retry_limit = int(act_retry_limit)
 
         self.stats = StreamStats()
         self.welcome: dict | None = None
@@ -166,7 +174,11 @@ class StreamClient:
         self._closing = False
         self._seq = 0
         self._resent_upto = 0
-        self._history: collections.deque[_Item] = collections.deque()
+        # Per kind, each in send order; merged by sequence number when re-sent.
+        self._history: dict[str, collections.deque[_Item]] = {
+            "audio": collections.deque(),
+            "frame": collections.deque(),
+        }
         # Before the first welcome, keep enough for any plausible model (2 s window, 1.5 s of
         # frame offsets at 30 Hz); the welcome then sets the exact figures.
         self._audio_history_s = 2.0 + self.history_margin_s
@@ -175,6 +187,7 @@ class StreamClient:
         self._latest: _Request | None = None
         self._next_id = 0
         self._replies: list[ActionChunk] = []
+        self._failed: list[int] = []
         self._reply_event = threading.Event()
         self._connected_event = threading.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -305,11 +318,21 @@ class StreamClient:
     def poll(self) -> list[ActionChunk]:
         with self._lock:
             out, self._replies = self._replies, []
-            self._reply_event.clear()
+            if not self._failed:  # the event means "something to take"
+                self._reply_event.clear()
         return out
 
     def wait(self, timeout_s: float) -> bool:
+        """Until a reply (or an error for the latest request) is ready."""
         return self._reply_event.wait(timeout_s)
+
+    def take_failed(self) -> list[int]:
+        """Requests the server answered with an error since the last call."""
+        with self._lock:
+            out, self._failed = self._failed, []
+            if not self._replies:
+                self._reply_event.clear()
+        return out
 
     # -- internals: shared state ------------------------------------------------------------
 
@@ -324,28 +347,19 @@ class StreamClient:
         with self._lock:
             self._seq += 1
             item = _Item(self._seq, kind, time_s, msg)
-            self._history.append(item)
-            self._trim_history()
+            self._history[kind].append(item)
+            self._trim_history(kind)
             if self._connected:
                 self._enqueue(("data", item))
 
-    def _trim_history(self) -> None:
-        newest: dict[str, float] = {}
-        for item in reversed(self._history):
-            newest.setdefault(item.kind, item.time_s)
-            if len(newest) == 2:
-                break
-        keep = {"audio": self._audio_history_s, "frame": self._frame_history_s}
-
-        def old(item: _Item) -> bool:
-            return item.time_s < newest[item.kind] - keep[item.kind]
-
-        # Items are in send order, audio and frames interleaved: drop old ones from the front
-        # (an old item behind a newer one of the other kind is dropped at a later trim).
-        while self._history and old(self._history[0]):
-            self._history.popleft()
-        if len(self._history) > 20000:  # a stream with no time progress; bound memory anyway
-            self._history.popleft()
+    def _trim_history(self, kind: str) -> None:
+        hist = self._history[kind]
+        keep = self._audio_history_s if kind == "audio" else self._frame_history_s
+        newest = hist[-1].time_s
+        while hist and hist[0].time_s < newest - keep:
+            hist.popleft()
+        while len(hist) > 20000:  # a stream whose clock does not advance: bound memory anyway
+            hist.popleft()
 
     # -- internals: the connection (event-loop thread) -----------------------------------------
 
@@ -417,7 +431,10 @@ class StreamClient:
                 max_size=self.max_message_bytes,
                 open_timeout=self.connect_timeout_s,
                 compression=None,
-                ping_interval=None,
+                # Keepalive pings: a server that vanished without closing (power, network) is
+                # noticed within a few seconds and the reconnect loop starts.
+                ping_interval=self.keepalive_s,
+                ping_timeout=self.keepalive_s * 2,
             )
             async with ws_cm as ws:
                 self._ws = ws
@@ -443,6 +460,11 @@ class StreamClient:
                 for task in done:
                     task.result()  # re-raise what ended the session
         except Exception as exc:
+            status = _refused_upgrade(exc)
+            if status is not None:
+                raise StreamFatalError(
+                    f"server refused the WebSocket upgrade: HTTP {status}"
+                ) from exc
             code = _close_code(exc)
             if code in FATAL_CLOSE_CODES:
                 raise StreamFatalError(
@@ -485,7 +507,9 @@ class StreamClient:
             # Anything queued before this point is in the snapshot (or older than needed).
             while not self._outbox.empty():
                 self._outbox.get_nowait()
-            snapshot = list(self._history)
+            snapshot = sorted(
+                [*self._history["audio"], *self._history["frame"]], key=lambda it: it.seq
+            )
             self._resent_upto = self._seq
             latest = self._latest
             self._connected = True
@@ -584,24 +608,21 @@ class StreamClient:
             self._reply_event.set()
 
     async def _on_error(self, ws, msg: dict) -> None:
+        """An error answering the latest request fails it at once (the executor asks again at
+        its next tick, after more sensor data, instead of this client re-sending a request the
+        server could not serve). `superseded` means a newer request is on its way: ignored."""
         code = str(msg.get("code"))
         self.stats.errors[code] += 1
         log.warning("stream: server error %s: %s", code, msg.get("message"))
+        if code == "superseded":
+            return
         with self._lock:
             latest = self._latest
-            retry = (
-                latest is not None
-                and msg.get("request_id") == latest.request_id
-                and not latest.answered
-                and code in RETRYABLE_ERRORS
-                and latest.retries < self.act_retry_limit
-            )
-            if retry:
-                latest.retries += 1
-        if retry:
-            await asyncio.sleep(0.05)
-            if latest is self._latest and not latest.answered:
-                await self._send_act(ws, latest)
+            if latest is None or msg.get("request_id") != latest.request_id or latest.answered:
+                return
+            latest.answered = True
+            self._failed.append(latest.request_id)
+            self._reply_event.set()
 
     def _on_pong(self, msg: dict) -> None:
         t_sent = msg.get("t")

@@ -63,7 +63,8 @@ def avid_norm_stats() -> tuple[tuple[float, ...], tuple[float, ...]]:
     """AVID's published AudioSet per-bin dB statistics (257 means, 257 stds).
 
     Source: github.com/facebookresearch/AVID-CMA, datasets/assets/
-    audio-spectDB-24k-513-norm-stats.npz, shipped as ht_service/data/avid_audioset_24k_norm_stats.json.
+    audio-spectDB-24k-513-norm-stats.npz (257 values per vector despite the name), shipped as
+    ht_service/data/avid_audioset_24k_norm_stats.json.
     """
     text = (
         resources.files("ht_service")

@@ -11,16 +11,15 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from client.cli import main
 from ht_service.episodes import EpisodeReader, validate_folder
 from ht_service.imaging import encode_jpeg
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_client_stream import ProtocolServer  # noqa: E402
+from test_client_stream import ProtocolServer
 
-from ht_service.episodes import EpisodeWriter  # noqa: E402
+from ht_service.episodes import EpisodeWriter
 
 ROOT = Path(__file__).resolve().parents[1]
 RATE = 32000
@@ -109,19 +108,22 @@ def test_record_with_keyboard_teleop_writes_a_valid_episode(tmp_path: Path) -> N
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.run(
         [sys.executable, "-m", "client.cli", "record", "--teleop", "keyboard", "--arm",
-         "kinematic", "--out", str(tmp_path), "--name", "demo.h5", "--duration", "5", "--quiet"],
+         "kinematic", "--out", str(tmp_path), "--name", "demo.h5", "--duration", "1", "--quiet"],
         input=b"ww", capture_output=True, env=env, timeout=60, cwd=ROOT,
     )  # fmt: skip
-    # stdin closed after "ww" without Enter: the run ends at --duration... too slow; so the
-    # keys and Enter are sent together in the next test. Here: the duration path.
+    # No Enter: the recording ends at --duration, with success unknown.
     assert proc.returncode == 0, proc.stderr.decode()
     [summary] = validate_folder(tmp_path)
     assert summary.ok, summary.error
     with EpisodeReader(tmp_path / "demo.h5") as r:
         assert r.meta["success"] is None
         assert r.meta["metadata"]["teleop"] == "keyboard"
+        assert 29 <= r.n_steps <= 32
         moved = r.ee_poses[-1][:3, 3] - r.ee_poses[0][:3, 3]
-        assert moved[0] == pytest.approx(0.008, abs=1e-3)  # 2 key steps of 4 mm
+        # Two key steps of 4 mm arrive in one tick: the safety layer's speed limits cut the
+        # 8 mm step, and the recorded actions are what was executed, not what was asked.
+        assert 0.004 < moved[0] <= 0.0084
+        np.testing.assert_allclose(r.actions[r.actions_recorded].sum(axis=0)[:3], moved, atol=1e-4)
 
 
 def test_record_ends_on_enter_with_success(tmp_path: Path) -> None:
@@ -133,5 +135,32 @@ def test_record_ends_on_enter_with_success(tmp_path: Path) -> None:
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr.decode()
     with EpisodeReader(tmp_path / "demo.h5") as r:
-        assert r.meta["success"] is True and r.n_steps <= 3
-        assert r.ee_poses[-1][2, 3] - r.ee_poses[0][2, 3] == pytest.approx(0.004, abs=5e-4)
+        # "r" and Enter arrive in the first tick: one step up, then the demonstration ends.
+        assert r.meta["success"] is True and r.n_steps == 1
+        np.testing.assert_allclose(r.actions[0], [0, 0, 0.004, 0, 0, 0], atol=1e-5)
+
+
+def test_sigterm_during_a_recording_keeps_the_episode(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "client.cli", "record", "--teleop", "keyboard", "--arm",
+         "kinematic", "--out", str(tmp_path), "--name", "demo.h5", "--duration", "30", "--quiet"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 30
+        while not (tmp_path / "demo.h5.partial").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err.decode()
+    assert not (tmp_path / "demo.h5.partial").exists()
+    with EpisodeReader(tmp_path / "demo.h5") as r:
+        assert r.meta["complete"] and r.meta["success"] is None and r.n_steps >= 5

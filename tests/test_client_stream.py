@@ -8,6 +8,7 @@ stale-reply rule and the fatal close codes. The end-to-end test against the real
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import socket
 import threading
 import time
@@ -38,6 +39,7 @@ class ProtocolServer:
         self.delay_s = delay_s
         self.sessions: list[dict] = []
         self.hold_replies = False
+        self.fail_acts = 0  # answer this many acts with an error first
         self.held: list[tuple] = []
         self._loop: asyncio.AbstractEventLoop | None = None
         self._server = None
@@ -105,6 +107,15 @@ class ProtocolServer:
                 session["frames"].append(msg["capture_time"])
             elif kind == "act":
                 session["acts"].append(msg["request_id"])
+                if self.fail_acts > 0:
+                    self.fail_acts -= 1
+                    error = {
+                        "type": "error",
+                        "code": "no_frames",
+                        "message": "act before any frame",
+                    }
+                    await ws.send(wire.pack({**error, "request_id": msg["request_id"]}))
+                    continue
                 reply = self._chunk(msg)
                 if self.hold_replies:
                     self.held.append((ws, reply))
@@ -173,6 +184,8 @@ class ProtocolServer:
 
     def kill(self) -> None:
         """Drop every connection abruptly (as a crashed server would) and stop listening."""
+        if self._thread is None or not self._thread.is_alive():
+            return
 
         async def go() -> None:
             self._server.close(close_connections=False)
@@ -309,11 +322,11 @@ def test_reconnect_resends_hello_recent_history_and_the_pending_request() -> Non
         # Audio: a contiguous run ending at the newest sample, covering the 2 s window.
         first, last = s["audio"][0], s["audio"][-1]
         assert last[0] + last[1] == n
-        assert (n - first[0]) / RATE >= 2.0
+        assert 2.0 <= (n - first[0]) / RATE <= 2.5 + 1067 / RATE  # window + margin, no more
         assert all(a[0] + a[1] == b[0] for a, b in zip(s["audio"], s["audio"][1:], strict=False))
         # Frames: ending at the newest, reaching back past the oldest offset (45 frames).
         assert s["frames"][-1] == pytest.approx(95 / 30)
-        assert s["frames"][-1] - s["frames"][0] >= 45 / 30
+        assert 45 / 30 <= s["frames"][-1] - s["frames"][0] <= 53 / 30 + 0.5 + 1e-9
         assert client.stats.connects == 2 and client.stats.disconnects == 1
         assert client.stats.resent_messages == len(s["audio"]) + len(s["frames"])
     finally:
@@ -383,3 +396,63 @@ def test_bad_arguments() -> None:
         client.send_audio(AudioBlock(np.zeros((10, 3), np.uint16), 0, 0.0))
     with pytest.raises(TypeError, match="dtype"):
         client.send_audio(AudioBlock(np.zeros((10, 4), np.int16), 0, 0.0))
+
+
+def test_sync_mode_on_a_simulated_clock_costs_no_simulated_time() -> None:
+    from client.arms.kinematic import KinematicArm
+    from client.clocks import ManualClock
+    from client.executor import Executor
+    from client.safety import SafetyLayer
+
+    server = ProtocolServer(_free_port(), delay_s=0.05).start()  # 50 ms of wall time per reply
+    clock = ManualClock()
+    arm = KinematicArm(clock)
+    infos = []
+    try:
+        with _client(server.port) as client:
+            assert client.wait_connected(5)
+            ex = Executor(SafetyLayer(arm, clock), client, clock, sync=True, on_tick=infos.append)
+            ex.run(max_ticks=9)
+            trace = [
+                None if i.request_id is None else (i.request_id, i.action_index) for i in infos
+            ]
+            # Exactly the zero-latency schedule: every reply is there by the next tick.
+            assert trace == [None, (1, 0), (1, 1), (2, 0), (2, 1), (3, 0), (3, 1), (4, 0), (4, 1)]
+            np.testing.assert_allclose(infos[3].action[0], 2e-4, atol=1e-7)
+            # With the server gone, ticks no longer wait for replies (the watchdog holds).
+            server.kill()
+            assert _wait(lambda: not client.connected)
+            t0 = time.monotonic()
+            ex.run(max_ticks=10)
+            assert time.monotonic() - t0 < 1.0
+            assert ex.safety.interventions["watchdog"] >= 1
+    finally:
+        with contextlib.suppress(Exception):
+            server.kill()
+
+
+def test_an_error_reply_makes_the_executor_ask_again_at_the_next_tick() -> None:
+    from client.arms.kinematic import KinematicArm
+    from client.clocks import ManualClock
+    from client.executor import Executor
+    from client.safety import SafetyLayer
+
+    server = ProtocolServer(_free_port()).start()
+    server.fail_acts = 1
+    clock = ManualClock()
+    infos = []
+    try:
+        with _client(server.port) as client:
+            assert client.wait_connected(5)
+            arm = KinematicArm(clock)
+            ex = Executor(SafetyLayer(arm, clock), client, clock, sync=True, on_tick=infos.append)
+            ex.run(max_ticks=6)
+            trace = [
+                None if i.request_id is None else (i.request_id, i.action_index) for i in infos
+            ]
+            # Request 1 (tick 0) fails; request 2 goes out at tick 1 and runs from tick 2.
+            assert trace == [None, None, (2, 0), (2, 1), (3, 0), (3, 1)]
+            assert ex.stats.request_errors == 1 and client.stats.errors["no_frames"] == 1
+            assert server.sessions[0]["acts"][:2] == [1, 2]
+    finally:
+        server.kill()

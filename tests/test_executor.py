@@ -10,7 +10,7 @@ import pytest
 
 from client.arms.kinematic import KinematicArm
 from client.clocks import ManualClock
-from client.executor import ActionChunk, Executor, LocalPolicy, min_horizon
+from client.executor import ActionChunk, Executor, LocalPolicy, bridge_horizon, min_horizon
 from client.safety import SafetyLayer
 
 DT = 1 / 30
@@ -50,6 +50,18 @@ def test_min_horizon() -> None:
     assert min_horizon(2, DT, DT) == 3
     assert min_horizon(2, 0.1, DT) == 5
     assert min_horizon(2, 0.101, DT) == 6
+    assert bridge_horizon(2, 0.0, DT) == 2 and bridge_horizon(2, DT, DT) == 2
+    assert bridge_horizon(2, 0.1, DT) == 6  # the 100 ms schedule below uses index 5
+
+
+def test_horizon_between_the_two_rules_runs_h_fresh_but_holds_between_chunks(caplog) -> None:
+    ex, _arm, _, _, infos = _setup(latency_s=0.1, horizon=5)
+    with caplog.at_level(logging.INFO, logger="client.executor"):
+        stats = ex.run(max_ticks=12)
+    assert not stats.horizon_short
+    assert any("would bridge it" in r.message for r in caplog.records)
+    # Chunk 1 runs 2, 3 (fresh) and 4 (bridging); tick 6 has nothing; chunk 2 arrives at 7.
+    assert _trace(infos)[3:9] == [(1, 2), (1, 3), (1, 4), None, (2, 2), (2, 3)]
 
 
 def test_zero_latency_runs_h_fresh_actions_per_chunk() -> None:

@@ -33,7 +33,7 @@ def tiny(tmp_path_factory: pytest.TempPathFactory, episodes: list[Path]):
 
 
 def test_bundle_layout_and_manifest(tiny) -> None:
-    net, cfg, norm, path = tiny
+    _net, cfg, norm, path = tiny
     names = sorted(p.name for p in path.iterdir())
     assert names == ["audio.onnx", "fusion.onnx", "manifest.json", "vision.onnx"]
     m = json.loads((path / "manifest.json").read_text())
@@ -59,7 +59,7 @@ def test_bundle_layout_and_manifest(tiny) -> None:
 def test_graphs_have_dynamic_batch_and_match_torch(tiny) -> None:
     import onnxruntime as ort
 
-    net, cfg, norm, path = tiny
+    net, cfg, _norm, path = tiny
     sess = ort.InferenceSession(str(path / "vision.onnx"), providers=["CPUExecutionProvider"])
     x = np.random.default_rng(0).uniform(0, 255, (5, 3, 64, 64)).astype(np.float32)
     got = sess.run(None, {"images": x})[0]
@@ -98,7 +98,7 @@ def test_export_refuses_to_overwrite_without_force(tiny) -> None:
 def test_vision_only_bundle(tmp_path, episodes) -> None:
     from ht_service.runtime import BundlePolicy
 
-    net, cfg, norm, path = make_tiny_bundle(tmp_path / "vo", episodes[:1], variant="vision_only")
+    net, _cfg, norm, path = make_tiny_bundle(tmp_path / "vo", episodes[:1], variant="vision_only")
     assert not (path / "audio.onnx").exists()
     m = json.loads((path / "manifest.json").read_text())
     assert m["audio_dim"] is None and "audio" not in m["graphs"]

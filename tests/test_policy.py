@@ -28,7 +28,7 @@ from ht_service.policy.encoders import (  # noqa: E402
 )
 from ht_service.policy.model import FusionHead, PolicyNet, count_parameters  # noqa: E402
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)
 
 
 def _randomize(sd: dict) -> dict:

@@ -7,6 +7,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from client import kinematics as K
 from client.arms.kinematic import KinematicArm
@@ -223,7 +225,23 @@ def test_watchdog_thread_holds_a_hung_loop_on_the_wall_clock() -> None:
             time.sleep(0.002)
         held_after = time.monotonic() - t0
         assert arm.holds == 1
-        assert held_after < DT + 0.05
+        # Deadline one period after the step, half a period of slack for the control loop.
+        assert DT <= held_after < 1.5 * DT + 0.03
+    finally:
+        layer.stop()
+
+
+def test_watchdog_thread_does_not_race_a_loop_that_is_on_time() -> None:
+    clock = WallClock()
+    arm = KinematicArm(clock)
+    layer = SafetyLayer(arm, clock)
+    layer.start_watchdog_thread()
+    try:
+        t0 = clock.now()
+        for k in range(20):
+            clock.sleep_until(t0 + k * DT)
+            layer.step(np.array([0.0005, 0, 0, 0, 0, 0]), now_s=t0 + k * DT)
+        assert arm.holds == 0 and layer.interventions["watchdog"] == 0
     finally:
         layer.stop()
 
@@ -280,3 +298,38 @@ def test_tool_mismatch_is_caught_at_start() -> None:
     arm = KinematicArm(clock, tool=K.FRANKA_HAND_TCP)
     with pytest.raises(ValueError, match="tool"):
         SafetyLayer(arm, clock)  # no tool given: FK(q) is the flange, 10 cm off
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    q_offset=st.lists(st.floats(-0.6, 0.6), min_size=7, max_size=7),
+    delta=st.lists(st.floats(-0.5, 0.5), min_size=6, max_size=6),
+    scale=st.sampled_from([1e-3, 1e-2, 1.0]),
+)
+def test_every_commanded_target_satisfies_every_limit(q_offset, delta, scale) -> None:
+    """Whatever the action and wherever the arm is, what reaches the arm obeys all limits."""
+    cfg = SafetyConfig()
+    q0 = np.clip(
+        K.Q_NOMINAL + np.asarray(q_offset),
+        K.JOINT_LOWER + cfg.joint_margin_rad,
+        K.JOINT_UPPER - cfg.joint_margin_rad,
+    )
+    layer, arm, _ = _layer(cfg, q0=q0)
+    before = arm.state()
+    step = layer.step(np.asarray(delta) * scale)
+    if step.refused:
+        assert arm.commands == [] and arm.holds == 1
+        return
+    t = step.target
+    move = K.pose_error(before.ee_pose, t.ee_pose)
+    assert np.linalg.norm(move[:3]) <= cfg.max_step_translation_m + 1e-4
+    assert np.linalg.norm(move[:3]) <= cfg.max_translation_speed_m_s * DT + 1e-9
+    assert np.linalg.norm(move[3:]) <= cfg.max_rotation_speed_rad_s * DT + 1e-9
+    assert np.all(np.abs(t.q - before.q) <= cfg.joint_velocity_limit * DT + 1e-9)
+    assert np.all(t.q >= np.minimum(K.JOINT_LOWER + cfg.joint_margin_rad, before.q) - 1e-12)
+    assert np.all(t.q <= np.maximum(K.JOINT_UPPER - cfg.joint_margin_rad, before.q) + 1e-12)
+    lo = np.minimum(cfg.workspace_min_m, before.ee_pose[:3, 3])
+    hi = np.maximum(cfg.workspace_max_m, before.ee_pose[:3, 3])
+    assert np.all(t.ee_pose[:3, 3] >= lo - 1e-4) and np.all(t.ee_pose[:3, 3] <= hi + 1e-4)
+    np.testing.assert_allclose(K.fk(t.q, K.FRANKA_HAND_TCP), t.ee_pose, atol=1e-12)
+    np.testing.assert_allclose(arm.state().q, t.q)

@@ -64,7 +64,7 @@ def _observation(reader: EpisodeReader, step: int):
 
 
 def _torch_actions(bundle, reader: EpisodeReader, idx: list[int], end: int) -> np.ndarray:
-    net, cfg, norm, path = bundle
+    net, _cfg, norm, path = bundle
     manifest = json.loads((path / "manifest.json").read_text())
     fc = FrontendConfig.from_dict(manifest["frontend"])
     spec_img = ImageSpec.from_dict(manifest["image"])
@@ -353,7 +353,7 @@ def test_non_loopback_bind_without_token_is_refused(bundle):
 
 
 def test_slow_model_does_not_block_liveness(bundle, episodes):
-    app = create_app(Settings(bundle=bundle[3], debug_infer_delay_s=1.5))
+    app = create_app(Settings(bundle=bundle[3], debug_infer_delay_s=1.0))
     reader = EpisodeReader(episodes[0])
     t_obs, idx, end = _observation(reader, 30)
     body = wire.pack(
@@ -379,8 +379,32 @@ def test_slow_model_does_not_block_liveness(bundle, episodes):
 
         total, lat, status = asyncio.run(run())
         assert status == 200
-        assert total >= 1.5  # the act really was slow
+        assert total >= 1.0  # the act really was slow
         assert max(lat) < 0.5, lat  # liveness answered while it ran
+
+        async def session() -> list[dict]:
+            got = []
+            async with websockets.connect(_ws_url(url)) as ws:
+                await ws.send(_hello())
+                wire.unpack(await ws.recv())
+                await ws.send(wire.pack({"type": "act", "request_id": 0}))
+                got.append(wire.unpack(await ws.recv()))  # no frames yet: an error, not a close
+                await ws.send(wire.pack({"type": "ping", "t": 1.25}))
+                got.append(wire.unpack(await ws.recv()))
+                for msg in episode_messages(reader, t_obs):
+                    await ws.send(wire.pack(msg))
+                for rid in (1, 2, 3):  # 1 runs (slowly); 2 waits and is replaced by 3
+                    await ws.send(wire.pack({"type": "act", "request_id": rid}))
+                while len(got) < 5:
+                    got.append(wire.unpack(await asyncio.wait_for(ws.recv(), 20)))
+            return got
+
+        got = asyncio.run(session())
+        assert got[0]["type"] == "error" and got[0]["code"] == "no_frames"
+        assert got[1] == {"type": "pong", "t": 1.25, "server_time": got[1]["server_time"]}
+        replies = {(m["type"], m["request_id"]) for m in got[2:]}
+        assert replies == {("chunk", 1), ("error", 2), ("chunk", 3)}
+        assert next(m for m in got[2:] if m["type"] == "error")["code"] == "superseded"
 
 
 def test_serves_default_bundle_without_configuration(monkeypatch):
@@ -397,3 +421,42 @@ def test_serves_default_bundle_without_configuration(monkeypatch):
         assert model["serving"]["default_bundle"] is True
         assert "default" in model["serving"]["default_bundle_note"]
         assert model["training"]["default_bundle"] is True
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_uvicorn_command_line(bundle, tmp_path):
+    """`uvicorn ht_service:app` itself (the README's first command), and its bind refusal."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("HT_", "UVICORN_"))}
+    env["HT_BUNDLE"] = str(bundle[3])
+    port = _free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "uvicorn", "ht_service:app", "--port", str(port)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    try:
+        ready = wait_ready(f"http://127.0.0.1:{port}", timeout_s=60)
+        assert ready["ready"] is True and ready["default_bundle"] is False
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+    # beyond loopback without a token: uvicorn exits at startup with the reason in its log
+    out = subprocess.run(
+        [sys.executable, "-m", "uvicorn", "ht_service:app", "--host", "0.0.0.0", "--port",
+         str(_free_port())],
+        env=env, capture_output=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode != 0
+    assert b"without a token" in out.stdout + out.stderr

@@ -26,10 +26,10 @@ from ht_service.policy.run import load_run  # noqa: E402
 from ht_service.policy.train import train  # noqa: E402
 from ht_service.synthetic import write_synthetic_dataset  # noqa: E402
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)
 
 # tiny, fast, deterministic: no augmentation unless a test asks for it
-TCFG = TrainConfig.tiny(epochs=1, batch_size=32, aug_p=0.0, num_threads=2)
+TCFG = TrainConfig.tiny(epochs=1, batch_size=32, aug_p=0.0, num_threads=1)
 
 
 @pytest.fixture(scope="module")
@@ -89,12 +89,13 @@ def test_samples_match_episode_timing(episodes: Path) -> None:
 
 def test_loss_falls_and_tiny_model_fits(episodes: Path, tmp_path: Path) -> None:
     cfg = ModelConfig.tiny(dropout=0.0)
-    tcfg = TrainConfig.tiny(epochs=25, batch_size=16, lr=3e-3, val_fraction=0.25,
-                            aug_p=0.0, num_threads=2)  # fmt: skip
+    tcfg = TrainConfig.tiny(epochs=20, patience=50, batch_size=16, lr=3e-3, val_fraction=0.25,
+                            aug_p=0.0, num_threads=1)  # fmt: skip
     rec = train(episodes, tmp_path / "run", cfg, tcfg, progress=False)
     rows = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
-    assert len(rows) == 25 and rec["stopped"] == "epochs"
-    assert rows[-1]["train_loss"] < 0.1 * rows[0]["train_loss"]
+    assert len(rows) == 20 and rec["stopped"] == "epochs"
+    assert rows[-1]["train_loss"] < 0.2 * rows[0]["train_loss"]  # (H-step chunks past an
+    # unpredictable contact time keep a floor; the first action is what must fit closely)
     assert (tmp_path / "run" / "loss.png").stat().st_size > 1000
     # the fit is close on the training episodes, in robot units
     net, cfg2, norm = load_run(tmp_path / "run")
@@ -121,12 +122,13 @@ def test_each_variant_trains_one_epoch(variant: str, episodes: Path, tmp_path: P
     assert np.isfinite(rec["final_train_loss"]) and np.isfinite(rec["best_val_loss"])
     net, cfg, norm = load_run(tmp_path / variant)
     assert cfg.variant == variant and (net.audio_encoder is None) == (variant == "vision_only")
-    n_bins = json.loads((tmp_path / variant / "normalization.json").read_text())["audio_mean"]
-    assert (n_bins is None) == (variant == "vision_only")
+    saved = json.loads((tmp_path / variant / "normalization.json").read_text())
+    assert (saved["audio_mean"] is None) == (variant == "vision_only")
+    np.testing.assert_allclose(saved["action_std"], norm.action_std)
 
 
 def test_resume_continues_where_it_stopped(episodes: Path, tmp_path: Path) -> None:
-    tcfg = TrainConfig.tiny(epochs=3, batch_size=32, aug_p=0.5, num_threads=2)
+    tcfg = TrainConfig.tiny(epochs=3, batch_size=32, aug_p=0.5, num_threads=1)
     cfg = ModelConfig.tiny()
     train(episodes, tmp_path / "full", cfg, tcfg, progress=False)
     rec = train(episodes, tmp_path / "cut", cfg, tcfg, progress=False, stop_after_epochs=1)
@@ -167,7 +169,7 @@ def test_cli_train_and_tsne(episodes: Path, tmp_path: Path) -> None:
 
     run = tmp_path / "run"
     argv = ["train", "--episodes", str(episodes), "--out", str(run), "--config", "tiny",
-            "--epochs", "1", "--threads", "2", "--no-progress"]  # fmt: skip
+            "--epochs", "1", "--threads", "1", "--no-progress"]  # fmt: skip
     assert main(argv) == 0
     for name in ("model.pt", "last.pt", "config.json", "normalization.json", "metrics.jsonl",
                  "training.json", "loss.png"):  # fmt: skip

@@ -33,8 +33,20 @@ def test_encoding_is_the_documented_layout() -> None:
 
 
 def test_scalars_bytes_and_plain_types() -> None:
-    msg = {"f": np.float32(1.5), "i": np.int64(7), "b": np.bool_(True), "raw": b"\x00\xff", "s": "é"}
-    assert wire.unpack(wire.pack(msg)) == {"f": 1.5, "i": 7, "b": True, "raw": b"\x00\xff", "s": "é"}
+    msg = {
+        "f": np.float32(1.5),
+        "i": np.int64(7),
+        "b": np.bool_(True),
+        "raw": b"\x00\xff",
+        "s": "é",
+    }
+    assert wire.unpack(wire.pack(msg)) == {
+        "f": 1.5,
+        "i": 7,
+        "b": True,
+        "raw": b"\x00\xff",
+        "s": "é",
+    }
 
 
 @pytest.mark.parametrize("arr", [np.zeros(2, complex), np.array(["a"]), np.array([object()])])

@@ -5,6 +5,13 @@ imports `client.sim.cli` to register its subcommands)."""
 
 from __future__ import annotations
 
+import os
+
+# MuJoCo picks its OpenGL backend when it is first imported: make that the off-screen OSMesa
+# (Debian libosmesa6) unless the user chose another (egl on a GPU machine).
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
 __all__ = ["SimArm", "SimClock", "SimSensors", "make_task"]
 
 

@@ -23,9 +23,8 @@ class SimArm(Arm):
         self.control_rate_hz = float(control_rate_hz)
         self.tool = sim.tool_tcp.copy()
         self.stopped = False
-        self.n_commands = 0
-        self.n_holds = 0
-        self.last_hold_time_s: float | None = None
+        self.command_times: list[float] = []  # simulated times of commands and holds (tests,
+        self.hold_times: list[float] = []  # status lines)
 
     def state(self) -> ArmState:
         return ArmState(
@@ -42,12 +41,11 @@ class SimArm(Arm):
         if not np.isfinite(duration) or duration <= 0:
             raise ValueError(f"target.duration_s must be positive, got {target.duration_s}")
         self.sim.command_q(q, duration)
-        self.n_commands += 1
+        self.command_times.append(self.sim.time)
 
     def hold(self) -> None:
         self.sim.hold()
-        self.n_holds += 1
-        self.last_hold_time_s = self.sim.time
+        self.hold_times.append(self.sim.time)
 
     def stop(self) -> None:
         self.sim.hold()

@@ -174,11 +174,7 @@ class ContactAudioSynth:
             for mode in self._modes:
                 y, mode[2] = signal.lfilter(mode[0], mode[1], excitation, zi=mode[2])
                 contact += y
-        # Piezo strain response: a low-frequency pulse proportional to the rate of change of the
-    # normal force (pressing and releasing are heard even without sliding), soft-limited.
-    pressure_gain: float = 0.0006  # V per N/s
-    pressure_max: float = 0.15
-    # Motor hum: three harmonics of a speed-dependent fundamental.
+        # Motor hum: three harmonics of a speed-dependent fundamental.
         f0 = m.hum_base_hz + m.hum_slope_hz * speed_env
         phase = self._hum_phase + np.cumsum(2 * np.pi * f0 / m.rate_hz)
         self._hum_phase = float(phase[-1] % (2 * np.pi))

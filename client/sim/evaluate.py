@@ -44,9 +44,13 @@ def run_policy_episode(
     connect_timeout_s: float = 30.0,
     out_path: str | Path | None = None,
     on_tick=None,
+    duration_s: float | None = None,
+    executor_kwargs: dict | None = None,
+    stream_kwargs: dict | None = None,
 ) -> EpisodeResult:
     """One closed-loop episode against a running server; returns success, reward and the
-    executor's counters in `metrics`."""
+    executor's counters in `metrics`. `duration_s` defaults to the task's time limit;
+    `executor_kwargs` / `stream_kwargs` go to `client.executor.Executor` / `StreamClient`."""
     from client.executor import Executor
     from client.stream import StreamClient
 
@@ -61,6 +65,7 @@ def run_policy_episode(
         camera_rate_hz=sens.camera_rate_hz,
         token=token,
         robot_id=f"sim-{task.name}-{setting}-{seed}",
+        **(stream_kwargs or {}),
     )
     writer = open_writer(Path(out_path), task, {"policy_server": server}) if out_path else None
     dt = 1.0 / task.arm.control_rate_hz
@@ -91,10 +96,15 @@ def run_policy_episode(
             writer.__enter__()
         client.start()
         if not client.wait_connected(connect_timeout_s):
-            raise RuntimeError(f"could not connect to {stream_url(server)} in {connect_timeout_s} s")
-        executor = Executor(safety, client, task.clock, h=h, sync=True, on_tick=tick_hook)
+            raise RuntimeError(
+                f"could not connect to {stream_url(server)} in {connect_timeout_s} s"
+            )
+        kwargs = {"sync": True, **(executor_kwargs or {})}
+        executor = Executor(safety, client, task.clock, h=h, on_tick=tick_hook, **kwargs)
         stats = executor.run(
-            duration_s=task.max_duration_s, before_tick=before_tick, should_stop=should_stop
+            duration_s=task.max_duration_s if duration_s is None else duration_s,
+            before_tick=before_tick,
+            should_stop=should_stop,
         )
         success, reward = task.success(), task.reward()
         path = str(writer.finish(success=success, reward=reward)) if writer is not None else None
@@ -112,6 +122,8 @@ def run_policy_episode(
         "dropped_late": stats.dropped_late,
         "stale_replies": stats.stale_replies,
         "requests": stats.requests,
+        "starved_ticks": stats.starved_ticks,
+        "connects": client.stats.connects,
         "latency_p50_s": None if lat is None else round(lat, 4),
         "safety_interventions": dict(safety.interventions),
         "wall_s": round(time.monotonic() - t_wall, 2),

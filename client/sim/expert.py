@@ -28,7 +28,6 @@ def _ry(theta: float) -> np.ndarray:
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
-
 @dataclass(frozen=True)
 class Waypoint:
     """Tool point position (m), pitch about the base y axis from straight down (rad), speed."""
@@ -85,6 +84,8 @@ class WaypointExpert:
 
 
 PRESS_M = 0.0015  # how far below the known surface the expert aims (a light, steady contact)
+SLOW_MPS = 0.015  # final approach speed, over the whole range the surface may be in
+SLOW_ZONE_M = 0.012  # the slow approach starts this far above the highest possible surface
 
 
 def spatula_waypoints(
@@ -96,8 +97,11 @@ def spatula_waypoints(
     x_end = task.center[0] + hd["pancake_dx"] + 0.022  # past the centre, short of the stop
     z = fz - PRESS_M
     return [
-        Waypoint((x0, y0, fz + 0.012), speed_mps=0.08),
-        Waypoint((x0, y0, z), speed_mps=0.01, dwell_s=0.2),
+        # Fast to just above the highest possible floor, then slowly until the (known) floor:
+        # the slow speed does not depend on the hidden height, so a policy can imitate it and
+        # stop on the sound of contact.
+        Waypoint((x0, y0, task.floor_range[1] + SLOW_ZONE_M), speed_mps=0.08),
+        Waypoint((x0, y0, z), speed_mps=SLOW_MPS, dwell_s=0.2),
         Waypoint((x_end, y0, z), speed_mps=0.04),
         Waypoint((x_end, y0, fz + 0.02), pitch=-0.03, speed_mps=0.03),
         Waypoint((x_end - 0.01, y0, fz + 0.07), pitch=-0.03, speed_mps=0.04, dwell_s=0.6),
@@ -112,8 +116,8 @@ def spoon_waypoints(
     x0, y0, _ = start[:3, 3]
     z = bz - PRESS_M
     return [
-        Waypoint((x0, y0, bz + 0.012), speed_mps=0.08),
-        Waypoint((x0, y0, z), speed_mps=0.01, dwell_s=0.2),
+        Waypoint((x0, y0, task.rim_z - task.depth_range[0] + SLOW_ZONE_M), speed_mps=0.08),
+        Waypoint((x0, y0, z), speed_mps=SLOW_MPS, dwell_s=0.2),
         # The scoop: tilt about the tip while it stays on the bottom, then drag along it.
         Waypoint((x0 + 0.005, y0, z), pitch=-0.45, speed_mps=0.01, pitch_speed_rps=0.35),
         Waypoint((x0 + 0.04, y0, z), pitch=-0.45, speed_mps=0.025),

@@ -15,8 +15,8 @@ from client.kinematics import JOINT_LOWER, JOINT_UPPER, PANDA_DH, PANDA_FLANGE_D
 # Joint position servo: stiffness (N m / rad), damping (N m s / rad), rotor armature (kg m^2).
 # Soft enough that pressing the tool 5 mm into a surface gives tens of newtons, not thousands,
 # stiff enough that free-space tracking lags by well under a millimetre at demo speeds.
-JOINT_KP = (2500.0, 2500.0, 2500.0, 2500.0, 2500.0, 2500.0, 2500.0)
-JOINT_DAMPING = (120.0, 120.0, 120.0, 120.0, 80.0, 80.0, 80.0)
+JOINT_KP = (2500.0, 700.0, 2500.0, 700.0, 2500.0, 2500.0, 2500.0)
+JOINT_DAMPING = (120.0, 70.0, 120.0, 70.0, 80.0, 80.0, 80.0)
 JOINT_ARMATURE = (0.3, 0.3, 0.3, 0.3, 0.2, 0.2, 0.2)
 LINK_MASS = (4.0, 4.0, 3.0, 3.0, 2.5, 1.5, 0.5)
 
@@ -90,8 +90,8 @@ def panda_body_xml(tool_xml: str, link_rgba: str = "0.92 0.92 0.94 1") -> str:
         else:
             parts.append('<site name="flange" pos="0 0 0" size="0.005"/>')
             parts.append(
-                f'<geom type="cylinder" size="0.035 0.006" pos="0 0 -0.006" rgba="0.3 0.3 0.3 1" '
-                f'contype="0" conaffinity="0" mass="0"/>'
+                '<geom type="cylinder" size="0.035 0.006" pos="0 0 -0.006" rgba="0.3 0.3 0.3 1" '
+                'contype="0" conaffinity="0" mass="0"/>'
             )
             parts.append(
                 f'<body name="tool" quat="{_fmt(TOOL_MOUNT_QUAT)}" gravcomp="1">'
@@ -116,7 +116,7 @@ def panda_actuator_xml() -> str:
 
 def tool_transform(tcp_in_tool: np.ndarray | tuple) -> np.ndarray:
     """Flange -> tool centre point (4, 4) for a point given in tool-mount coordinates."""
-    w, x, y, z = TOOL_MOUNT_QUAT
+    w, _, _, z = TOOL_MOUNT_QUAT
     angle = 2 * np.arctan2(z, w)
     c, s = np.cos(angle), np.sin(angle)
     T = np.eye(4)
@@ -142,6 +142,10 @@ def scene_xml(
 ) -> str:
     """A complete model: options, assets, lights, the fixed camera `main`, the arm holding the
     tool and the task's world bodies. The arm comes first, so its joints are qpos[:7]."""
+    camera_xml = (
+        f'<camera name="main" pos="{_fmt(camera_pos)}" '
+        f'xyaxes="{look_at_xyaxes(camera_pos, camera_target)}" fovy="{camera_fovy:g}"/>'
+    )
     return f"""<mujoco model="ht_sim">
 <compiler angle="radian" autolimits="true"/>
 <option timestep="{timestep:g}" integrator="implicitfast" cone="elliptic" impratio="2"/>
@@ -153,7 +157,7 @@ def scene_xml(
 <asset>{assets_xml}</asset>
 <worldbody>
 {lights_xml}
-<camera name="main" pos="{_fmt(camera_pos)}" xyaxes="{look_at_xyaxes(camera_pos, camera_target)}" fovy="{camera_fovy:g}"/>
+{camera_xml}
 {panda_body_xml(tool_xml, link_rgba)}
 {world_xml}
 </worldbody>

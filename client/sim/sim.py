@@ -11,6 +11,7 @@ slow the machine is.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 from collections.abc import Callable
@@ -144,12 +145,14 @@ class Simulation:
 
     def settle(self, seconds: float) -> None:
         """Let free objects come to rest before the episode clock starts (no audio, no frames)."""
-        for _ in range(int(round(seconds / self.dt))):
+        for _ in range(round(seconds / self.dt)):
             self.data.ctrl[:7] = self._q_to
             self.mujoco.mj_step(self.model, self.data)
         self.data.time = 0.0
         self._t0 = self._t1 = 0.0
         self._prev_tcp = self.tcp_pose()[:3, 3].copy()
+        if self._renderer is not None and self._next_frame_index == 0:
+            self._render_frame()  # frame 0 at t = 0, so the first observation has an image
 
     # -- commands ---------------------------------------------------------------------------
     def command_q(self, q_target: np.ndarray, duration_s: float) -> None:
@@ -237,7 +240,9 @@ class Simulation:
         rgb = self._renderer.render()
         buf = io.BytesIO()
         Image.fromarray(rgb).save(buf, format="JPEG", quality=self.jpeg_quality)
-        self._frames.append(CameraFrame(buf.getvalue(), float(self.data.time), self._next_frame_index))
+        self._frames.append(
+            CameraFrame(buf.getvalue(), float(self.data.time), self._next_frame_index)
+        )
         self._next_frame_index += 1
 
     def render_rgb(self) -> np.ndarray:
@@ -265,8 +270,6 @@ class Simulation:
 
     def close(self) -> None:
         if self._renderer is not None:
-            try:
+            with contextlib.suppress(Exception):  # GL teardown problems must not mask results
                 self._renderer.close()
-            except Exception:  # pragma: no cover - GL teardown at interpreter exit
-                pass
             self._renderer = None

@@ -260,7 +260,9 @@ class Task:
 
     def _touching(self, geom_prefix: str) -> float:
         """Total tool normal force on geoms whose name starts with `geom_prefix`."""
-        return sum(c.normal_force_n for c in self.sim.tool_contacts if c.other_geom.startswith(geom_prefix))
+        return sum(
+            c.normal_force_n for c in self.sim.tool_contacts if c.other_geom.startswith(geom_prefix)
+        )
 
 
 def _down_pose(p) -> np.ndarray:
@@ -278,22 +280,23 @@ class SpatulaTask(Task):
     """Slide the spatula under the pancake on a pan floor of hidden height, then lift it."""
 
     name = "spatula"
-    max_duration_s = 12.0
-    force_limit_n = 120.0
+    max_duration_s = 14.0
+    force_limit_n = 80.0
+    floor_range = (0.03, 0.07)  # height of the pan floor (hidden), m
     center = (0.55, 0.0)
     wall_top = 0.125
     inner_x = (-0.24, 0.14)  # relative to center
     inner_y = 0.11
-    blade_half = (0.05, 0.04, 0.0015)
-    edge_half = 0.0025  # half height of the pancake's rounded foot (its bottom edge)
+    blade_half = (0.05, 0.04, 0.0025)
+    edge_half = 0.004  # half height of the pancake's rounded foot (its bottom edge)
     stop_gap = 0.002
     stop_half_height = 0.02
     handle_len = 0.2
-    tcp_in_tool = (0.1, 0.0, 0.2 + 2 * 0.0015)  # front edge of the blade, bottom face
+    tcp_in_tool = (0.1, 0.0, 0.2 + 2 * 0.0025)  # front edge of the blade, bottom face
 
     def _sample_hidden(self, rng: np.random.Generator) -> dict:
         return {
-            "floor_z": float(0.03 + rng.uniform(0.0, 0.04)),
+            "floor_z": float(rng.uniform(*self.floor_range)),
             "pancake_radius": float(rng.uniform(0.035, 0.042)),
             "pancake_half_height": float(rng.uniform(0.008, 0.012)),
             "pancake_dx": float(rng.uniform(-0.01, 0.01)),
@@ -357,8 +360,8 @@ class SpatulaTask(Task):
         L = self.handle_len
         rgba = _rgba(v.tool_rgb)
         return (
-            f'<geom name="handle" type="capsule" fromto="0 0 0.02 0 0 {L - 0.012:.4f}" size="0.008" '
-            f'rgba="{rgba}" contype="0" conaffinity="0"/>'
+            f'<geom name="handle" type="capsule" fromto="0 0 0.02 0 0 {L - 0.012:.4f}" '
+            f'size="0.008" rgba="{rgba}" contype="0" conaffinity="0"/>'
             f'<geom name="neck" type="box" size="0.006 0.02 0.006" pos="0.004 0 {L - 0.006:.4f}" '
             f'rgba="{rgba}" contype="0" conaffinity="0"/>'
             f'<geom name="lip" type="box" size="0.003 {by} 0.006" pos="0.003 0 {L - 0.006:.4f}" '
@@ -430,8 +433,9 @@ class SpoonTask(Task):
     """Push the spoon to the hidden bottom of the bowl, tilt it while touching the bottom, lift."""
 
     name = "spoon"
-    max_duration_s = 11.0
+    max_duration_s = 14.0
     force_limit_n = 60.0
+    depth_range = (0.045, 0.10)  # bowl depth below the rim (hidden), m
     center = (0.55, 0.0)
     rim_z = 0.13
     bowl_radius = 0.075
@@ -442,7 +446,7 @@ class SpoonTask(Task):
     scoop_tilt_rad = np.deg2rad(20.0)
 
     def _sample_hidden(self, rng: np.random.Generator) -> dict:
-        depth = float(rng.uniform(0.045, 0.10))
+        depth = float(rng.uniform(*self.depth_range))
         return {
             "depth": depth,
             "bottom_z": float(self.rim_z - depth),
@@ -480,8 +484,9 @@ class SpoonTask(Task):
         return (
             f'<geom name="handle" type="capsule" fromto="0 0 0.02 0 0 {L:.4f}" size="0.006" '
             f'rgba="{rgba}" contype="0" conaffinity="0"/>'
-            f'<geom name="spoon_head" type="ellipsoid" size="{rx} {ry} {rz}" pos="0 0 {L + rz:.4f}" '
-            f'rgba="0.78 0.78 0.8 1" friction="0.3 0.005 0.0001" priority="1" condim="4"/>'
+            f'<geom name="spoon_head" type="ellipsoid" size="{rx} {ry} {rz}" '
+            f'pos="0 0 {L + rz:.4f}" rgba="0.78 0.78 0.8 1" friction="0.3 0.005 0.0001" '
+            f'priority="1" condim="4"/>'
         )
 
     def start_pose(self) -> np.ndarray:

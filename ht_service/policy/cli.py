@@ -27,6 +27,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--patience", type=int)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--horizon", type=int, help="H predicted actions (default 8)")
+    t.add_argument("--frontend", help="audio frontend preset (default: the config's, paper16k)")
+    t.add_argument("--val-fraction", type=float, help="share of episodes held out (default 0.2)")
     t.add_argument("--encoders", help="converted R3M/AVID weights (ht policy convert-weights)")
     t.add_argument("--byola", help="BYOL-A encoder weights (ht train-byola output) for byola")
     t.add_argument("--resume", action="store_true", help="continue from RUN/last.pt")
@@ -86,14 +88,17 @@ def _train(args: argparse.Namespace) -> int:
     from ht_service.policy.train import train
 
     overrides = {}
-    for key in ("epochs", "batch_size", "lr", "patience"):
+    for key in ("epochs", "batch_size", "lr", "patience", "val_fraction"):
         v = getattr(args, key)
         if v is not None:
             overrides[key] = v
     overrides["seed"] = args.seed
     if args.threads:
         overrides["num_threads"] = args.threads
-    mcfg_over = {"horizon": args.horizon} if args.horizon else {}
+    mcfg_over: dict = {"horizon": args.horizon} if args.horizon else {}
+    if args.frontend:
+        key = "byola_frontend_preset" if args.variant == "byola" else "frontend_preset"
+        mcfg_over[key] = args.frontend
     cfg = ModelConfig.named(args.config, args.variant, **mcfg_over)
     tcfg = TrainConfig.named(args.config, **overrides)
     record = train(

@@ -208,7 +208,9 @@ class TrainConfig:
     num_threads: int | None = None  # torch CPU threads (None: torch's default)
     frame_cache_bytes: int = 8 << 30  # decoded, resized frames kept in memory up to this
     decode_threads: int = 4
-    action_std_floor: float = 1e-6  # an action dim that never varies is scaled by 1
+    # an action dim that (nearly) never varies in the demos gets this std instead (m, m, m,
+    # rad, rad, rad): small, so the net's residual output there stays a negligible motion
+    action_std_floor: tuple[float, ...] = (1e-4, 1e-4, 1e-4, 1e-3, 1e-3, 1e-3)
     audio_std_floor: float = 1e-3
     # image augmentation, applied to a whole sample (its 4 frames alike) with probability aug_p:
     # a random crop instead of the centre crop, and ColorJitter(brightness, contrast, saturation,

@@ -195,7 +195,8 @@ def compute_normalization(
     acts = np.concatenate([e.actions for e in train], axis=0)
     a_mean = acts.mean(axis=0)
     a_std = acts.std(axis=0)
-    a_std = np.where(a_std < tcfg.action_std_floor, 1.0, a_std)
+    floor = np.resize(np.asarray(tcfg.action_std_floor, dtype=np.float64), a_std.shape)
+    a_std = np.maximum(a_std, floor)
     audio_mean = audio_std = None
     fdict = None
     if frontend_config is not None and train and train[0].raw_spec is not None:

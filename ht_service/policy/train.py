@@ -242,6 +242,7 @@ def train(
     from tqdm import tqdm
 
     stopped = "epochs"
+    last_plot = 0.0
     epoch = start_epoch - 1
     for epoch in range(start_epoch, tcfg.epochs + 1):
         if bad_epochs >= tcfg.patience:
@@ -329,7 +330,12 @@ def train(
         metrics.append(row)
         with open(metrics_path, "a") as f:
             f.write(json.dumps(row) + "\n")
-        _plot(metrics, out / "loss.png")
+        final = epoch == tcfg.epochs or (
+            stop_after_epochs is not None and epoch - start_epoch + 1 >= stop_after_epochs
+        )
+        if final or time.time() - last_plot > 10.0:  # plotting every epoch would cost seconds
+            _plot(metrics, out / "loss.png")
+            last_plot = time.time()
         if progress:
             print(
                 f"epoch {epoch}: train {train_loss:.4f}  val {val_loss:.4f}"
@@ -339,8 +345,8 @@ def train(
         if stop_after_epochs is not None and epoch - start_epoch + 1 >= stop_after_epochs:
             stopped = "interrupted"
             break
-    else:
-        stopped = "early" if bad_epochs >= tcfg.patience else "epochs"
+    if stopped == "early" or not (out / "loss.png").exists():
+        _plot(metrics, out / "loss.png")
     train_ds.close()
     val_ds.close()
 

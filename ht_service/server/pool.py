@@ -9,10 +9,12 @@ latency that no robot can use.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import heapq
+import itertools
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -35,6 +37,11 @@ class PoolResult:
 
 
 class InferencePool:
+    """Worker threads fed from a priority queue: chunk computations (``act``/``tick``, priority
+    0) are started before background work (frame encoding, priority 1); FIFO within a priority.
+    A robot's chunk therefore never waits behind a backlog of frame encodes, only behind the
+    jobs already running."""
+
     def __init__(
         self, workers: int, max_queue: int, metrics: Metrics, debug_delay_s: float = 0.0
     ) -> None:
@@ -42,20 +49,44 @@ class InferencePool:
         self.max_queue = int(max_queue)
         self.metrics = metrics
         self.debug_delay_s = float(debug_delay_s)
-        self._executor = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="ht-infer")
-        self._lock = threading.Lock()
+        self._cv = threading.Condition()
+        self._heap: list[tuple[int, int, Callable[[], None]]] = []
+        self._seq = itertools.count()
+        self._closed = False
         self._in_flight = 0
+        self._threads = [
+            threading.Thread(target=self._worker, name=f"ht-infer-{i}", daemon=True)
+            for i in range(self.workers)
+        ]
+        for t in self._threads:
+            t.start()
 
     @property
     def in_flight(self) -> int:
         return self._in_flight
 
-    async def run(self, kind: str, fn: Callable[..., T], *args: Any) -> PoolResult:
+    def _worker(self) -> None:
+        while True:
+            with self._cv:
+                while not self._heap and not self._closed:
+                    self._cv.wait()
+                if self._closed and not self._heap:
+                    return
+                _, _, job = heapq.heappop(self._heap)
+            job()
+
+    async def run(
+        self, kind: str, fn: Callable[..., T], *args: Any, priority: int = 0
+    ) -> PoolResult:
         """Run ``fn(*args)`` in a worker; returns its value with the queue and compute times.
 
         Raises :class:`PoolBusy` when more than ``workers + max_queue`` jobs are in flight.
         """
-        with self._lock:
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[Any] = loop.create_future()
+        with self._cv:
+            if self._closed:
+                raise PoolBusy("the inference pool is shut down")
             if self._in_flight >= self.workers + self.max_queue:
                 self.metrics.errors_total.labels(kind="busy").inc()
                 raise PoolBusy(
@@ -67,26 +98,44 @@ class InferencePool:
         submitted = time.perf_counter()
         times = [0.0, 0.0]
 
-        def job() -> T:
+        def settle(value: Any, exc: BaseException | None) -> None:
+            if fut.cancelled():
+                return
+            if exc is not None:
+                fut.set_exception(exc)
+            else:
+                fut.set_result(value)
+
+        def job() -> None:
             start = time.perf_counter()
             times[0] = start - submitted
+            value, error = None, None
             try:
+                if fut.cancelled():  # the requester is gone: skip the work
+                    return
                 if self.debug_delay_s > 0:
                     time.sleep(self.debug_delay_s)
-                return fn(*args)
+                value = fn(*args)
+            except BaseException as exc:
+                error = exc
             finally:
                 times[1] = time.perf_counter() - start
+                with self._cv:
+                    self._in_flight -= 1
+                    self.metrics.queue_depth.set(self._in_flight)
+                with contextlib.suppress(RuntimeError):  # loop closed at shutdown
+                    loop.call_soon_threadsafe(settle, value, error)
 
-        try:
-            loop = asyncio.get_running_loop()
-            value = await loop.run_in_executor(self._executor, job)
-        finally:
-            with self._lock:
-                self._in_flight -= 1
-                self.metrics.queue_depth.set(self._in_flight)
+        with self._cv:
+            heapq.heappush(self._heap, (int(priority), next(self._seq), job))
+            self._cv.notify()
+        value = await fut
         self.metrics.queue_seconds.labels(kind=kind).observe(times[0])
         self.metrics.compute_seconds.labels(kind=kind).observe(times[1])
         return PoolResult(value=value, queue_s=times[0], compute_s=times[1])
 
     def shutdown(self) -> None:
-        self._executor.shutdown(wait=False, cancel_futures=True)
+        with self._cv:
+            self._closed = True
+            self._heap.clear()
+            self._cv.notify_all()

@@ -110,10 +110,13 @@ class StreamSession:
                 f"{first_sample_index} goes backwards (expected >= {self.next_sample})",
             )
         if self.frontend is not None:
-            with self._lock:
-                self.frontend.push(
-                    samples, first_sample_index=first_sample_index, capture_time=capture_time
-                )
+            try:
+                with self._lock:
+                    self.frontend.push(
+                        samples, first_sample_index=first_sample_index, capture_time=capture_time
+                    )
+            except (ValueError, TypeError) as exc:
+                raise InputError("audio", f"refused by the frontend: {exc}") from None
         self.next_sample = first_sample_index + n
         self.audio_blocks += 1
         self.audio_end_time = capture_time + n / self.hello.rate_hz
@@ -227,11 +230,12 @@ class StreamSession:
                 f.done.set()
         self.frames_encoded += len(ok)
 
-    def encode_pending(self) -> int:
-        """Background job: encode every frame not yet claimed. Returns how many it encoded."""
+    def encode_pending(self, limit: int | None = None) -> int:
+        """Background job: encode the oldest frames not yet claimed (at most ``limit``).
+        Returns how many it encoded."""
         with self._lock:
             todo = [f for f in self.frames if not f.claimed]
-        mine = self._claim(todo)
+        mine = self._claim(todo[:limit] if limit else todo)
         self._encode(mine)
         return len(mine)
 

@@ -33,6 +33,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("ht_service.server")
 
 PROTOCOL_VERSION = 1
+MAX_FRAMES_PER_JOB = 2  # background encodes stay short, so a chunk never waits long behind one
 
 
 class SessionClose(Exception):
@@ -179,8 +180,13 @@ class StreamHandler:
     async def _send(self, obj: dict[str, Any]) -> None:
         data = wire.pack(obj)
         async with self._send_lock:
-            if self.ws.application_state == WebSocketState.CONNECTED:
+            if self.ws.application_state != WebSocketState.CONNECTED:
+                return
+            try:
                 await self.ws.send_bytes(data)
+            except Exception as exc:  # the client went away mid-reply: end the session quietly
+                log.debug("send failed (%r); ending the session", exc)
+                self._fail(SessionClose(1001, "connection lost while sending"))
 
     # -- the session ---------------------------------------------------------------------
 
@@ -315,7 +321,9 @@ class StreamHandler:
         assert self.session is not None
         while self.session.has_unencoded():
             try:
-                res = await self.state.pool.run("frames", self.session.encode_pending)
+                res = await self.state.pool.run(
+                    "frames", self.session.encode_pending, MAX_FRAMES_PER_JOB, priority=1
+                )
             except PoolBusy:
                 return  # the chunk computation will encode what it needs
             except Exception:

@@ -58,7 +58,12 @@ def wait_ready(base_url: str, token: str | None = None, timeout_s: float = 30.0)
     deadline = time.monotonic() + timeout_s
     last: Any = None
     while time.monotonic() < deadline:
-        r = httpx.get(base_url + "/readyz", headers=headers, timeout=5)
+        try:
+            r = httpx.get(base_url + "/readyz", headers=headers, timeout=5)
+        except httpx.TransportError as exc:  # not listening yet
+            last = repr(exc)
+            time.sleep(0.1)
+            continue
         if r.status_code == 200:
             return r.json()
         last = r.text

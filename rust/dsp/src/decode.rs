@@ -79,6 +79,21 @@ pub fn validate_mask(channels: usize, mask: Option<&[bool]>) -> Result<Vec<usize
     }
 }
 
+fn mean_fixed<T: Copy, const N: usize>(
+    data: &[T],
+    dst: &mut [f32],
+    inv: f32,
+    conv: &impl Fn(T) -> f32,
+) {
+    for (o, row) in dst.iter_mut().zip(data.chunks_exact(N)) {
+        let mut acc = 0.0f32;
+        for &v in &row[..N] {
+            acc += conv(v);
+        }
+        *o = acc * inv;
+    }
+}
+
 fn mean_into<T: Copy>(
     data: &[T],
     channels: usize,
@@ -88,22 +103,32 @@ fn mean_into<T: Copy>(
 ) {
     let frames = data.len() / channels;
     let inv = 1.0 / used.len() as f32;
-    out.reserve(frames);
+    let start = out.len();
+    out.resize(start + frames, 0.0);
+    let dst = &mut out[start..];
     if used.len() == channels {
-        for row in data.chunks_exact(channels) {
-            let mut acc = 0.0f32;
-            for &v in row {
-                acc += conv(v);
+        match channels {
+            1 => mean_fixed::<T, 1>(data, dst, inv, &conv),
+            2 => mean_fixed::<T, 2>(data, dst, inv, &conv),
+            4 => mean_fixed::<T, 4>(data, dst, inv, &conv),
+            8 => mean_fixed::<T, 8>(data, dst, inv, &conv),
+            _ => {
+                for (o, row) in dst.iter_mut().zip(data.chunks_exact(channels)) {
+                    let mut acc = 0.0f32;
+                    for &v in row {
+                        acc += conv(v);
+                    }
+                    *o = acc * inv;
+                }
             }
-            out.push(acc * inv);
         }
     } else {
-        for row in data.chunks_exact(channels) {
+        for (o, row) in dst.iter_mut().zip(data.chunks_exact(channels)) {
             let mut acc = 0.0f32;
             for &c in used {
                 acc += conv(row[c]);
             }
-            out.push(acc * inv);
+            *o = acc * inv;
         }
     }
 }
@@ -126,7 +151,7 @@ pub fn downmix(
             "block is empty: it must hold at least one frame",
         ));
     }
-    if samples.len() % channels != 0 {
+    if !samples.len().is_multiple_of(channels) {
         return Err(DspError::value(format!(
             "block holds {} values, not a whole number of {channels}-channel frames",
             samples.len()

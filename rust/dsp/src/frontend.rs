@@ -54,9 +54,33 @@ fn window_span(engine: &Engine, m: i64) -> (i64, i64) {
     }
 }
 
+/// Reusable per-thread buffers for `batch`, so repeated calls do not fault in fresh pages.
+#[derive(Default)]
+struct BatchScratch {
+    mono: Vec<f32>,
+    model: Vec<f32>,
+    frames: Vec<f32>,
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<BatchScratch> = std::cell::RefCell::new(BatchScratch::default());
+}
+
+/// Frames (capture samples) of `samples[a..b]` as a sub-block.
+fn sub_block(samples: Samples<'_>, channels: usize, a: usize, b: usize) -> Samples<'_> {
+    let (a, b) = (a * channels, b * channels);
+    match samples {
+        Samples::I16(d) => Samples::I16(&d[a..b]),
+        Samples::U16(d) => Samples::U16(&d[a..b]),
+        Samples::I32(d) => Samples::I32(&d[a..b]),
+        Samples::F32(d) => Samples::F32(&d[a..b]),
+    }
+}
+
 /// Spectrograms of the windows ending at capture-rate sample indices `ends` (exclusive) of one
 /// recording, written to `out` as N x (T x F). Element i equals what a `Stream` gives after
-/// being pushed `samples[..ends[i]]`.
+/// being pushed `samples[..ends[i]]`. Only the capture and model samples the windows need are
+/// decoded and resampled; a frame shared by several windows is computed once.
 #[allow(clippy::too_many_arguments)]
 pub fn batch(
     engine: &Engine,
@@ -70,9 +94,28 @@ pub fn batch(
     out: &mut [f32],
 ) -> Result<()> {
     let used = validate_mask(channels, mask)?;
-    let mut mono = Vec::new();
-    downmix(samples, channels, &used, decoding, &mut mono)?;
-    let n = mono.len() as i64;
+    if samples.is_empty() {
+        return Err(DspError::value(
+            "samples is empty: it must hold at least one frame",
+        ));
+    }
+    if !samples.len().is_multiple_of(channels) {
+        return Err(DspError::value(format!(
+            "samples holds {} values, not a whole number of {channels}-channel frames",
+            samples.len()
+        )));
+    }
+    if let Samples::F32(d) = samples {
+        if let Some(pos) = d.iter().position(|v| !v.is_finite()) {
+            return Err(DspError::value(format!(
+                "samples holds a non-finite sample ({}) at frame {}, channel {}",
+                d[pos],
+                pos / channels,
+                pos % channels
+            )));
+        }
+    }
+    let n = (samples.len() / channels) as i64;
     for (i, &e) in ends.iter().enumerate() {
         if e < 0 || e > n {
             return Err(DspError::value(format!(
@@ -80,99 +123,131 @@ pub fn batch(
             )));
         }
     }
-    let (t, f) = (engine.cfg.n_frames, engine.n_bins());
+    let cfg = &engine.cfg;
+    let (t, f) = (cfg.n_frames, engine.n_bins());
     if out.len() != ends.len() * t * f {
         return Err(DspError::value("output buffer has the wrong size"));
     }
     if ends.is_empty() {
         return Ok(());
     }
+    let models: Vec<i64> = ends.iter().map(|&e| kernel.outputs_complete(e)).collect();
+    let m_hi = *models.iter().max().unwrap_or(&0);
+    let m_lo = models
+        .iter()
+        .map(|&m| window_span(engine, m).0)
+        .min()
+        .unwrap_or(0);
     let max_end = *ends.iter().max().unwrap_or(&0);
-    // Model-rate signal with `lead` zeros in front, so windows before the start read zeros.
-    let m_total = kernel.outputs_complete(max_end);
-    let lead = engine.cfg.span() as i64 + engine.cfg.n_fft as i64 + engine.cfg.hop as i64;
-    let mut model = vec![0.0f32; (lead + m_total) as usize];
-    {
-        let mut padded = vec![0.0f32; kernel.width];
-        padded.extend_from_slice(&mono[..max_end as usize]);
-        let groups = kernel.groups_complete(max_end);
-        let body = &mut model[lead as usize..(lead + groups * kernel.new as i64) as usize];
-        let pad_start = -(kernel.width as i64);
+    // Groups (and so capture samples) the windows read.
+    let new = kernel.new as i64;
+    let k_lo = floor_div(m_lo.max(0), new);
+    let k_hi = kernel.groups_complete(max_end);
+    let base = if m_lo < 0 { m_lo } else { k_lo * new };
+    let c_lo = k_lo * kernel.orig as i64 - kernel.width as i64;
+    SCRATCH.with(|cell| -> Result<()> {
+        let mut guard = cell.borrow_mut();
+        let sc = &mut *guard;
+        // Decoded capture samples from c_lo (zeros before the start).
+        sc.mono.clear();
+        sc.mono.resize((-c_lo).max(0) as usize, 0.0);
+        let a = c_lo.max(0) as usize;
+        if (max_end as usize) > a {
+            let block = sub_block(samples, channels, a, max_end as usize);
+            downmix(block, channels, &used, decoding, &mut sc.mono)?;
+        }
+        // Model samples from `base` (zeros before the start).
+        sc.model.clear();
+        sc.model.resize((m_hi - base).max(0) as usize, 0.0);
+        if k_hi > k_lo {
+            let off = (k_lo * new - base) as usize;
+            let body = &mut sc.model[off..off + ((k_hi - k_lo) * new) as usize];
+            let mono = &sc.mono;
+            let per = 256usize;
+            par_rows(
+                body,
+                kernel.new * per,
+                threads,
+                || (),
+                |_, first, rows| {
+                    let k0 = k_lo + (first * per) as i64;
+                    let k1 = k0 + (rows.len() / kernel.new) as i64;
+                    kernel.compute_groups(mono, c_lo, k0, k1, rows);
+                },
+            );
+        }
+        let model = &sc.model;
+        let row = t * f;
+        if cfg.center {
+            let w = cfg.window_samples as i64;
+            par_rows(
+                out,
+                row,
+                threads,
+                || engine.worker(),
+                |wk, first, rows| {
+                    for (j, dst) in rows.chunks_exact_mut(row).enumerate() {
+                        let a = (models[first + j] - w - base) as usize;
+                        engine.centred_window(wk, &model[a..a + w as usize], dst);
+                    }
+                },
+            );
+            return Ok(());
+        }
+        // Frames on the absolute grid: compute each needed frame once, then assemble windows.
+        let (hop, n_fft) = (cfg.hop as i64, cfg.n_fft as i64);
+        let lasts: Vec<i64> = models.iter().map(|&m| floor_div(m - n_fft, hop)).collect();
+        let lo = lasts.iter().min().copied().unwrap_or(0) - t as i64 + 1;
+        let hi = lasts.iter().max().copied().unwrap_or(0);
+        let n_frames = (hi - lo + 1) as usize;
+        let mut needed = vec![false; n_frames];
+        for &l in &lasts {
+            let a = (l - t as i64 + 1 - lo) as usize;
+            needed[a..a + t].iter_mut().for_each(|x| *x = true);
+        }
+        sc.frames.clear();
+        sc.frames.resize(n_frames * f, 0.0);
         par_rows(
-            body,
-            kernel.new * 256,
+            &mut sc.frames,
+            f,
             threads,
-            || (),
-            |_, first, rows| {
-                let k0 = (first * 256) as i64;
-                let k1 = k0 + (rows.len() / kernel.new) as i64;
-                kernel.compute_groups(&padded, pad_start, k0, k1, rows);
+            || engine.worker(),
+            |wk, first, rows| {
+                for (j, dst) in rows.chunks_exact_mut(f).enumerate() {
+                    let idx = first + j;
+                    if needed[idx] {
+                        let a = ((lo + idx as i64) * hop - base) as usize;
+                        engine.frame(wk, &model[a..a + cfg.n_fft], dst);
+                    }
+                }
             },
         );
-    }
-    let cfg = &engine.cfg;
-    let row = t * f;
-    if cfg.center {
-        let w = cfg.window_samples as i64;
+        let frames = &sc.frames;
         par_rows(
             out,
             row,
             threads,
-            || engine.worker(),
-            |wk, first, rows| {
+            || (),
+            |_, first, rows| {
                 for (j, dst) in rows.chunks_exact_mut(row).enumerate() {
-                    let m = kernel.outputs_complete(ends[first + j]);
-                    let a = (lead + m - w) as usize;
-                    engine.centred_window(wk, &model[a..a + w as usize], dst);
+                    let a = (lasts[first + j] - t as i64 + 1 - lo) as usize;
+                    dst.copy_from_slice(&frames[a * f..(a + t) * f]);
+                    engine.finalize(dst);
                 }
             },
         );
-        return Ok(());
-    }
-    // Frames on the absolute grid: compute each needed frame once, then assemble windows.
-    let (hop, n_fft) = (cfg.hop as i64, cfg.n_fft as i64);
-    let lasts: Vec<i64> = ends
-        .iter()
-        .map(|&e| floor_div(kernel.outputs_complete(e) - n_fft, hop))
-        .collect();
-    let lo = lasts.iter().min().copied().unwrap_or(0) - t as i64 + 1;
-    let hi = lasts.iter().max().copied().unwrap_or(0);
-    let n_frames = (hi - lo + 1) as usize;
-    let mut needed = vec![false; n_frames];
-    for &l in &lasts {
-        let a = (l - t as i64 + 1 - lo) as usize;
-        needed[a..a + t].iter_mut().for_each(|x| *x = true);
-    }
-    let mut frames = vec![0.0f32; n_frames * f];
-    par_rows(
-        &mut frames,
-        f,
-        threads,
-        || engine.worker(),
-        |wk, first, rows| {
-            for (j, dst) in rows.chunks_exact_mut(f).enumerate() {
-                let idx = first + j;
-                if needed[idx] {
-                    let fr = lo + idx as i64;
-                    let a = (lead + fr * hop) as usize;
-                    engine.frame(wk, &model[a..a + cfg.n_fft], dst);
-                }
+        Ok(())
+    })?;
+    SCRATCH.with(|cell| {
+        // Keep the buffers for the next call, but not the memory of a huge recording.
+        let mut guard = cell.borrow_mut();
+        let sc = &mut *guard;
+        for v in [&mut sc.mono, &mut sc.model, &mut sc.frames] {
+            if v.capacity() > 1 << 22 {
+                *v = Vec::new();
             }
-        },
-    );
-    par_rows(
-        out,
-        row,
-        threads,
-        || (),
-        |_, first, rows| {
-            for (j, dst) in rows.chunks_exact_mut(row).enumerate() {
-                let a = (lasts[first + j] - t as i64 + 1 - lo) as usize;
-                dst.copy_from_slice(&frames[a * f..(a + t) * f]);
-                engine.finalize(dst);
-            }
-        },
-    );
+        }
+    });
     Ok(())
 }
 
@@ -329,12 +404,14 @@ impl Stream {
         }
         if let Some(t) = capture_time {
             if !t.is_finite() {
-                return Err(DspError::value(format!("capture_time={t}: must be finite")));
+                return Err(DspError::value(format!(
+                    "capture_time={t:?}: must be finite"
+                )));
             }
             if let Some(last) = self.clock.last_time() {
                 if t < last {
                     return Err(DspError::value(format!(
-                        "capture_time={t} goes backwards (previous block: {last})"
+                        "capture_time={t:?} goes backwards (previous block: {last:?})"
                     )));
                 }
             }

@@ -29,6 +29,8 @@ pub struct ResampleKernel {
     /// Taps per phase (2 * width + orig).
     pub taps: usize,
     coeffs: Vec<f32>,
+    /// Per phase, the taps as (polyphase component, offset, coefficient), component-major.
+    plan: Vec<(usize, usize, f32)>,
 }
 
 /// Largest filter we accept (phases x taps), so that an odd rate pair cannot exhaust memory.
@@ -61,6 +63,7 @@ impl ResampleKernel {
                 width: 0,
                 taps: 1,
                 coeffs: vec![1.0],
+                plan: vec![(0, 0, 1.0)],
             });
         }
         let lpw = lowpass_filter_width as f64;
@@ -87,12 +90,21 @@ impl ResampleKernel {
                 coeffs.push((s * w * scale) as f32);
             }
         }
+        let mut plan = Vec::with_capacity(coeffs.len());
+        for p in 0..new {
+            for r in 0..orig {
+                for j in (r..taps).step_by(orig) {
+                    plan.push((r, j / orig, coeffs[p * taps + j]));
+                }
+            }
+        }
         Ok(ResampleKernel {
             orig,
             new,
             width,
             taps,
             coeffs,
+            plan,
         })
     }
 
@@ -151,14 +163,14 @@ impl ResampleKernel {
             for p in 0..new {
                 acc.clear();
                 acc.resize(ng, 0.0);
-                let h = &self.coeffs[p * taps..(p + 1) * taps];
-                // Blocks of 16 outputs stay in registers across all taps.
+                // Taps in (component, offset) order: a fixed order, the same for every
+                // chunking. Blocks of 16 outputs stay in registers across all taps.
+                let plan = &self.plan[p * taps..(p + 1) * taps];
                 let mut i0 = 0;
                 while i0 + 16 <= ng {
                     let mut a = [0.0f32; 16];
-                    for (j, &hj) in h.iter().enumerate() {
-                        let q = j / orig + i0;
-                        let c = &comps[j % orig][q..q + 16];
+                    for &(r, q, hj) in plan {
+                        let c: &[f32] = &comps[r][q + i0..q + i0 + 16];
                         for l in 0..16 {
                             a[l] += hj * c[l];
                         }
@@ -168,8 +180,8 @@ impl ResampleKernel {
                 }
                 for (i, slot) in acc.iter_mut().enumerate().skip(i0) {
                     let mut a = 0.0f32;
-                    for (j, &hj) in h.iter().enumerate() {
-                        a += hj * comps[j % orig][j / orig + i];
+                    for &(r, q, hj) in plan {
+                        a += hj * comps[r][q + i];
                     }
                     *slot = a;
                 }

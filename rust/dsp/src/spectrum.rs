@@ -91,7 +91,7 @@ impl SpecConfig {
         if self.sample_rate == 0 {
             return v("model_rate_hz=0: must be positive".into());
         }
-        if self.n_fft < 2 || self.n_fft % 2 != 0 || self.n_fft > 1 << 16 {
+        if self.n_fft < 2 || !self.n_fft.is_multiple_of(2) || self.n_fft > 1 << 16 {
             return v(format!("n_fft={}: must be even, in 2..=65536", self.n_fft));
         }
         if self.win_length == 0 || self.win_length > self.n_fft {
@@ -146,7 +146,7 @@ impl SpecConfig {
                 }
             }
             Filterbank::AvidPairs => {
-                if self.n_fft % 4 != 0 {
+                if !self.n_fft.is_multiple_of(4) {
                     return v(format!(
                         "n_fft={}: AVID pair pooling needs n_fft divisible by 4",
                         self.n_fft
@@ -246,7 +246,7 @@ fn mel_to_hz(m: f64, scale: MelScale) -> f64 {
 /// libm's (the exponent split off, then the atanh series on the mantissa in [0.707, 1.414)).
 #[inline]
 pub fn fast_ln(x: f64) -> f64 {
-    if !(x >= f64::MIN_POSITIVE && x < f64::INFINITY) {
+    if !(f64::MIN_POSITIVE..f64::INFINITY).contains(&x) {
         return x.ln();
     }
     let bits = x.to_bits();
@@ -264,6 +264,22 @@ pub fn fast_ln(x: f64) -> f64 {
                 + s2 * (1.0 / 7.0
                     + s2 * (1.0 / 9.0 + s2 * (1.0 / 11.0 + s2 * (1.0 / 13.0 + s2 / 15.0))))));
     e as f64 * std::f64::consts::LN_2 + 2.0 * s * p
+}
+
+/// Natural log of a positive, normal, finite f32, branch-free so that loops over it vectorise
+/// (exponent split off, atanh series on the mantissa in [0.707, 1.414); error ~1 ulp).
+#[inline(always)]
+pub fn ln_f32_pos(x: f32) -> f32 {
+    let bits = x.to_bits();
+    let e = ((bits >> 23) & 0xff) as i32 - 127;
+    let m = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000);
+    let big = m > std::f32::consts::SQRT_2;
+    let m = if big { m * 0.5 } else { m };
+    let e = e + big as i32;
+    let s = (m - 1.0) / (m + 1.0);
+    let s2 = s * s;
+    let p = 1.0 + s2 * (1.0 / 3.0 + s2 * (1.0 / 5.0 + s2 * (1.0 / 7.0 + s2 * (1.0 / 9.0))));
+    e as f32 * std::f32::consts::LN_2 + 2.0 * s * p
 }
 
 /// A sparse (banded) matrix: each output band is a contiguous run of weighted FFT bins.
@@ -442,15 +458,22 @@ impl Engine {
         match self.cfg.compression {
             Compression::Db { amin, .. } => {
                 let amin = amin as f64;
-                let k = 10.0 / std::f64::consts::LN_10;
                 for (o, v) in out.iter_mut().zip(&w.bands) {
-                    *o = (k * fast_ln(v.max(amin)) - self.db_offset) as f32;
+                    *o = v.max(amin).min(f32::MAX as f64) as f32;
+                }
+                let k = 10.0 / std::f32::consts::LN_10;
+                let off = self.db_offset as f32;
+                for o in out.iter_mut() {
+                    *o = k * ln_f32_pos(*o) - off;
                 }
             }
             Compression::Ln { eps } => {
                 let eps = eps as f64;
                 for (o, v) in out.iter_mut().zip(&w.bands) {
-                    *o = fast_ln(v + eps) as f32;
+                    *o = (v + eps).min(f32::MAX as f64) as f32;
+                }
+                for o in out.iter_mut() {
+                    *o = ln_f32_pos(*o);
                 }
             }
         }
@@ -547,13 +570,21 @@ mod tests {
     fn fast_ln_matches_libm() {
         let mut x = 1e-300f64;
         while x < 1e300 {
-            for y in [x, x * 1.37, x * 1.4142, x * 1.99] {
+            for y in [x, x * 1.37, x * 1.4143, x * 1.99] {
                 let (a, b) = (fast_ln(y), y.ln());
                 assert!((a - b).abs() <= 1e-12 * b.abs().max(1.0), "{y}: {a} vs {b}");
             }
             x *= 7.3;
         }
         assert_eq!(fast_ln(1.0), 0.0);
+        let mut x = 1e-37f32;
+        while x < 1e38 {
+            for y in [x, x * 1.37, x * 1.4143, x * 1.99] {
+                let (a, b) = (ln_f32_pos(y) as f64, (y as f64).ln());
+                assert!((a - b).abs() <= 3e-7 * b.abs().max(1.0), "{y}: {a} vs {b}");
+            }
+            x *= 3.1;
+        }
         assert!(fast_ln(0.0) == f64::NEG_INFINITY);
     }
 

@@ -1,0 +1,389 @@
+"""``python -m ht_service.bench serve [--json]``: serving benchmarks on the full-size model.
+
+(a) ONNX Runtime vs torch eager, same inputs, same thread count (one full forward, batch 1);
+(b) a streaming tick with the frame-embedding cache vs an uncached full forward (both from JPEG
+    frames and raw capture audio, as the server receives them);
+(c) WebSocket sessions against a real server process, each streaming 4 x 32 kHz audio and 30 Hz
+    JPEG frames in real time and asking for a chunk every h = 2 control steps: latency from the
+    ``act`` sent to the chunk received, p50/p99, as a fraction of the 66.7 ms budget.
+
+The model is ``ModelConfig.paper()`` with random weights (speed does not depend on the values),
+exported once to a cache folder. Not a test: the numbers depend on the machine and its load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+BUDGET_MS = 2 / 30.0 * 1e3  # h = 2 steps at 30 Hz
+
+
+def _pct(xs: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(xs), q)) if xs else float("nan")
+
+
+def _time(fn: Any, reps: int, warmup: int = 2) -> list[float]:
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t) * 1e3)
+    return out
+
+
+def _summ(xs: list[float]) -> dict[str, float]:
+    return {"median_ms": _pct(xs, 50), "p90_ms": _pct(xs, 90), "n": len(xs)}
+
+
+def build_paper_bundle(cache: Path, episodes: list[Path]) -> tuple[Any, Any, Any, Path]:
+    """ModelConfig.paper() with random weights, exported (reused from ``cache`` if present)."""
+    import torch
+
+    from ht_service.export import export_bundle
+    from ht_service.frontend import FrontendConfig
+    from ht_service.policy import ModelConfig, Normalization, PolicyNet
+
+    torch.manual_seed(0)
+    cfg = ModelConfig.paper()
+    net = PolicyNet(cfg).eval()
+    out = cache / "paper_bundle"
+    rng = np.random.default_rng(0)
+    fc = FrontendConfig.preset(cfg.audio_preset)
+    mean, std = rng.normal(-30, 5, fc.n_bins), rng.uniform(5, 15, fc.n_bins)
+    fc = fc.with_normalization(mean, std)
+    norm = Normalization(
+        action_mean=np.zeros(6),
+        action_std=np.full(6, 0.01),
+        audio_mean=mean,
+        audio_std=std,
+        frontend=fc.to_dict(),
+    )
+    if not (out / "manifest.json").is_file():
+        export_bundle(
+            net, cfg, norm, out, check_episodes=episodes[:1], n_check=2, overwrite=True,
+            training={"bench": "random weights"},
+        )  # fmt: skip
+    return net, cfg, norm, out
+
+
+def bench_ort_vs_torch(net: Any, bundle: Path, threads: int, reps: int) -> dict[str, Any]:
+    import torch
+
+    from ht_service.runtime import BundlePolicy
+
+    torch.set_num_threads(threads)
+    policy = BundlePolicy(bundle, threads=threads)
+    rng = np.random.default_rng(1)
+    s = policy.manifest["image"]["crop"]
+    shape = policy.manifest["graphs"]["audio"]["inputs"][0]["shape"]
+    images = rng.uniform(0, 255, (1, 4, 3, s, s)).astype(np.float32)
+    spec = rng.normal(0, 1, (1, 1, int(shape[2]), int(shape[3]))).astype(np.float32)
+    ti, ts = torch.from_numpy(images), torch.from_numpy(spec)
+
+    def run_torch() -> None:
+        with torch.inference_mode():
+            net(ti, ts)
+
+    def run_ort() -> None:
+        fe = policy.embed_frames(images[0])
+        ae = policy.embed_audio(spec)
+        policy.head_normalized(fe[None], ae)
+
+    t_torch = _time(run_torch, reps)
+    t_ort = _time(run_ort, reps)
+    with torch.inference_mode():
+        ref = net(ti, ts).numpy()
+    fe = policy.embed_frames(images[0])
+    got = policy.head_normalized(fe[None], policy.embed_audio(spec))
+    return {
+        "threads": threads,
+        "torch_eager": _summ(t_torch),
+        "onnxruntime": _summ(t_ort),
+        "speedup": _pct(t_torch, 50) / _pct(t_ort, 50),
+        "max_abs_diff": float(np.max(np.abs(got - ref))),
+    }
+
+
+def bench_cached_tick(bundle: Path, episode: Path, threads: int, reps: int) -> dict[str, Any]:
+    from ht_service.episodes import EpisodeReader
+    from ht_service.imaging import decode_jpeg
+    from ht_service.runtime import BundlePolicy, select_frame_indices
+    from ht_service.server.session import Hello, StreamSession
+
+    policy = BundlePolicy(bundle, threads=threads)
+    r = EpisodeReader(episode)
+    t_obs = float(r.frame_times_s[-1])
+    end = r.sample_at_time(t_obs)
+    idx = select_frame_indices(r.frame_times_s, t_obs, policy.frame_offsets, 30.0)
+    jpegs = [r.jpeg(i) for i in idx]
+    audio = np.ascontiguousarray(r.audio[:end])
+
+    def uncached() -> None:
+        policy.act([decode_jpeg(j) for j in jpegs], audio, 32000)
+
+    hello = Hello(4, 32000, r.meta["audio_dtype"], 30.0, "request", 2, None, None)
+    session = StreamSession(policy, hello, 4096 * 4096)
+    first = r.first_sample_counter
+    t_a = float(r.audio_capture_time_s[0])
+    for row in range(0, end, 16000):
+        session.push_audio(audio[row : row + 16000], first + row, t_a + row / 32000)
+    for i in sorted(set(idx)):
+        session.add_frame(r.jpeg(i), float(r.frame_times_s[i]))
+    session.encode_pending()
+    block = 32000 // 30
+    t_next = [t_obs]
+
+    def cached() -> None:
+        # a new audio block arrives (one control step), then the tick: spectrogram window +
+        # audio encoder + head; the 4 frame embeddings come from the cache
+        row = int(np.random.default_rng(len(t_next)).integers(0, end - block))
+        t_next[0] += block / 32000
+        session.push_audio(
+            np.ascontiguousarray(r.audio[row : row + block]), int(session.next_sample), t_next[0]
+        )
+        session.compute(t_obs)
+
+    t_unc = _time(uncached, reps)
+    t_cac = _time(cached, reps)
+    res = session.compute(t_obs)
+    return {
+        "threads": threads,
+        "uncached_forward": _summ(t_unc),
+        "cached_tick": _summ(t_cac),
+        "ratio": _pct(t_unc, 50) / _pct(t_cac, 50),
+        "tick_frames_cached": res.timings["frames_cached"],
+        "tick_breakdown_ms": {k: round(v, 3) for k, v in res.timings.items() if k.endswith("_ms")},
+    }
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+async def _session(url: str, reader: Any, duration_s: float, lat: list[float], info: dict) -> None:
+    import websockets
+
+    from ht_service import wire
+
+    rate = int(reader.meta["audio_rate_hz"])
+    block = rate // 30  # one control step of audio
+    audio = reader.audio
+    n_rows = audio.shape[0]
+    async with websockets.connect(url, max_size=None) as ws:
+        await ws.send(
+            wire.pack(
+                {"type": "hello", "protocol": 1, "audio_channels": int(audio.shape[1]),
+                 "audio_rate_hz": rate, "audio_dtype": str(audio.dtype), "camera_rate_hz": 30.0}
+            )
+        )  # fmt: skip
+        welcome = wire.unpack(await ws.recv())
+        assert welcome["type"] == "welcome", welcome
+        pending: dict[int, float] = {}
+
+        async def reader_task() -> None:
+            while True:
+                msg = wire.unpack(await ws.recv())
+                if msg["type"] == "chunk":
+                    t0 = pending.pop(msg["request_id"], None)
+                    if t0 is not None:
+                        lat.append((time.perf_counter() - t0) * 1e3)
+                elif msg["type"] == "error":
+                    info["errors"] = info.get("errors", 0) + 1
+                    key = f"error_{msg.get('code')}"
+                    info[key] = info.get(key, 0) + 1
+                    pending.pop(msg.get("request_id"), None)
+
+        rt = asyncio.ensure_future(reader_task())
+        start = time.perf_counter()
+        step = 0
+        sample = 0
+        frame_i = 0
+        try:
+            while time.perf_counter() - start < duration_s:
+                due = start + step / 30.0
+                await asyncio.sleep(max(0.0, due - time.perf_counter()))
+                t_cap = step / 30.0
+                row = sample % max(1, n_rows - block)
+                await ws.send(
+                    wire.pack(
+                        {"type": "audio", "first_sample_index": sample, "capture_time": t_cap,
+                         "pcm": audio[row : row + block].tobytes()}
+                    )
+                )  # fmt: skip
+                sample += block
+                await ws.send(
+                    wire.pack(
+                        {"type": "frame", "capture_time": t_cap,
+                         "jpeg": reader.jpeg(frame_i % reader.n_frames)}
+                    )
+                )  # fmt: skip
+                frame_i += 1
+                if step % 2 == 1 and step > 2:
+                    rid = step
+                    pending[rid] = time.perf_counter()
+                    await ws.send(
+                        wire.pack({"type": "act", "request_id": rid, "observation_time": t_cap})
+                    )
+                step += 1
+            await asyncio.sleep(0.5)
+        finally:
+            rt.cancel()
+            with contextlib.suppress(BaseException):
+                await rt
+        info["unanswered"] = info.get("unanswered", 0) + len(pending)
+
+
+def bench_sessions(
+    bundle: Path, episode: Path, counts: list[int], duration_s: float, threads: int, workers: int
+) -> dict[str, Any]:
+    from ht_service.episodes import EpisodeReader
+
+    port = _free_port()
+    env = dict(os.environ)
+    env.update(
+        HT_BUNDLE=str(bundle),
+        HT_HOST="127.0.0.1",
+        HT_PORT=str(port),
+        HT_ORT_THREADS=str(threads),
+        HT_INFER_WORKERS=str(workers),
+        HT_MAX_SESSIONS="64",
+    )
+    env.pop("HT_TOKEN", None)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ht_service.server"],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        from ht_service.server.testing import wait_ready
+
+        base = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                wait_ready(base, timeout_s=2)
+                break
+            except Exception:
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    err = proc.stderr.read().decode() if proc.stderr else ""
+                    raise RuntimeError(f"server did not start: {err[-2000:]}") from None
+        reader = EpisodeReader(episode)
+        _ = reader.audio
+        url = f"ws://127.0.0.1:{port}/v1/stream"
+        results = {}
+        for n in counts:
+            lat: list[float] = []
+            info: dict[str, int] = {}
+
+            async def run(n: int = n, lat: list[float] = lat, info: dict = info) -> None:
+                await asyncio.gather(
+                    *(_session(url, reader, duration_s, lat, info) for _ in range(n))
+                )
+
+            asyncio.run(run())
+            p50, p99 = _pct(lat, 50), _pct(lat, 99)
+            results[str(n)] = {
+                "sessions": n,
+                "chunks": len(lat),
+                "p50_ms": p50,
+                "p99_ms": p99,
+                "p50_fraction_of_budget": p50 / BUDGET_MS,
+                "p99_fraction_of_budget": p99 / BUDGET_MS,
+                "errors": info.get("errors", 0),
+                "error_codes": {k[6:]: v for k, v in info.items() if k.startswith("error_")},
+                "unanswered": info.get("unanswered", 0),
+                "load_average_1min": os.getloadavg()[0],
+            }
+        return {
+            "budget_ms": BUDGET_MS,
+            "server": {"ort_threads": threads, "infer_workers": workers},
+            "duration_s": duration_s,
+            "results": results,
+        }
+    finally:
+        proc.terminate()
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(timeout=10)
+        if proc.poll() is None:
+            proc.kill()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m ht_service.bench serve", description=__doc__)
+    parser.add_argument("--json", action="store_true", help="print the results as JSON")
+    parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--reps", type=int, default=20)
+    parser.add_argument("--duration", type=float, default=8.0, help="seconds per session count")
+    parser.add_argument("--sessions", default="1,4,8")
+    parser.add_argument("--workers", type=int, default=1, help="server inference workers")
+    parser.add_argument("--cache", default=None, help="folder for the exported paper bundle")
+    args = parser.parse_args(argv)
+
+    from ht_service.synthetic import write_synthetic_dataset
+
+    cache = Path(args.cache or Path(tempfile.gettempdir()) / "ht-bench-serve")
+    cache.mkdir(parents=True, exist_ok=True)
+    eps_dir = cache / "episodes"
+    episodes = sorted(eps_dir.glob("*.h5")) or write_synthetic_dataset(eps_dir, 1, seed=0)
+    t0 = time.perf_counter()
+    net, _cfg, _norm, bundle = build_paper_bundle(cache, episodes)
+    from ht_service.policy import count_parameters
+
+    out: dict[str, Any] = {
+        "model": {"config": "paper", "parameters": count_parameters(net)["total"]},
+        "cpu_count": os.cpu_count(),
+        "load_average_1min_at_start": os.getloadavg()[0],
+        "bundle_seconds": time.perf_counter() - t0,
+    }
+    out["a_ort_vs_torch"] = bench_ort_vs_torch(net, bundle, args.threads, args.reps)
+    out["b_cached_tick"] = bench_cached_tick(bundle, episodes[0], args.threads, args.reps)
+    counts = [int(x) for x in args.sessions.split(",") if x]
+    out["c_ws_sessions"] = bench_sessions(
+        bundle, episodes[0], counts, args.duration, args.threads, args.workers
+    )
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        a, b, c = out["a_ort_vs_torch"], out["b_cached_tick"], out["c_ws_sessions"]
+        print(f"model: paper, {out['model']['parameters'] / 1e6:.1f} M parameters")
+        print(
+            f"(a) full forward, {a['threads']} threads: torch eager "
+            f"{a['torch_eager']['median_ms']:.1f} ms, ONNX Runtime "
+            f"{a['onnxruntime']['median_ms']:.1f} ms -> {a['speedup']:.2f}x "
+            f"(max abs diff {a['max_abs_diff']:.1e})"
+        )
+        print(
+            f"(b) uncached forward {b['uncached_forward']['median_ms']:.1f} ms, cached tick "
+            f"{b['cached_tick']['median_ms']:.1f} ms -> {b['ratio']:.2f}x cheaper"
+        )
+        for r in c["results"].values():
+            print(
+                f"(c) {r['sessions']} session(s) at 30 Hz, h=2: p50 {r['p50_ms']:.1f} ms "
+                f"({r['p50_fraction_of_budget']:.2f} of 66.7 ms), p99 {r['p99_ms']:.1f} ms "
+                f"({r['p99_fraction_of_budget']:.2f}); {r['chunks']} chunks, "
+                f"errors {r['error_codes'] or 0}, {r['unanswered']} unanswered, "
+                f"load {r['load_average_1min']:.1f}"
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

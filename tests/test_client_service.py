@@ -1,0 +1,200 @@
+"""The robot-side client against the real service: `ht_service` under uvicorn on 127.0.0.1,
+real ONNX bundle, real WebSocket protocol. A closed loop on the ideal arm with replayed
+sensors; killing the server mid-run makes the watchdog hold the arm within one control period
+of the deadline, and the client reconnects and carries on when the server returns."""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from client.arms.kinematic import KinematicArm
+from client.clocks import WallClock
+from client.executor import Executor
+from client.safety import SafetyLayer
+from client.sources.replay import EpisodeReplay
+from client.stream import StreamClient
+from ht_service.episodes import EpisodeReader
+
+TOKEN = "client-test-token-123"
+DEFAULT_BUNDLE = Path(__file__).resolve().parents[1] / "ht_service/data/default_bundle"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def episode(tmp_path_factory) -> Path:
+    from ht_service.synthetic import write_synthetic_dataset
+
+    return write_synthetic_dataset(tmp_path_factory.mktemp("eps"), 1, seed=5)[0]
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory, episode) -> Path | None:
+    """The committed default bundle when there is one (no torch needed), else a tiny one."""
+    if (DEFAULT_BUNDLE / "manifest.json").exists():
+        return None
+    pytest.importorskip("torch", reason="building a test bundle needs torch")
+    from ht_service.server.testing import make_tiny_bundle
+
+    return make_tiny_bundle(tmp_path_factory.mktemp("b") / "bundle", seed=2)[3]
+
+
+class Uvicorn:
+    """The service on a fixed loopback port, so it can be stopped and started again there."""
+
+    def __init__(self, bundle: Path | None, port: int) -> None:
+        self.bundle, self.port = bundle, port
+        self._server = None
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> Uvicorn:
+        import uvicorn
+
+        from ht_service.server.app import create_app
+        from ht_service.server.settings import Settings
+        from ht_service.server.testing import wait_ready
+
+        app = create_app(Settings(bundle=self.bundle, token=TOKEN))
+        config = uvicorn.Config(
+            app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="on"
+        )
+        self._server = uvicorn.Server(config)
+        self._thread = threading.Thread(target=self._server.run, daemon=True)
+        self._thread.start()
+        t0 = time.monotonic()
+        while not self._server.started:
+            assert self._thread.is_alive() and time.monotonic() - t0 < 60, "uvicorn did not start"
+            time.sleep(0.01)
+        wait_ready(f"http://127.0.0.1:{self.port}", token=TOKEN)
+        return self
+
+    def stop(self) -> None:
+        self._server.should_exit = True
+        self._server.force_exit = True
+        self._thread.join(10)
+
+    @property
+    def ws_url(self) -> str:
+        return f"ws://127.0.0.1:{self.port}/v1/stream"
+
+
+@pytest.fixture(scope="module")
+def service(bundle):
+    srv = Uvicorn(bundle, _free_port()).start()
+    yield srv
+    srv.stop()
+
+
+def _stream(url: str, reader: EpisodeReader, **kw) -> StreamClient:
+    m = reader.meta
+    return StreamClient(
+        url, audio_rate_hz=m["audio_rate_hz"], audio_channels=m["audio_channels"],
+        audio_dtype=m["audio_dtype"], camera_rate_hz=m["camera_rate_hz"],
+        backoff_initial_s=0.05, backoff_max_s=0.2, **kw,
+    )  # fmt: skip
+
+
+def test_chunk_from_the_real_service(service, episode) -> None:
+    clock = WallClock()
+    replay = EpisodeReplay(episode, clock, start_s=clock.now() - 2.5)  # 2.5 s already captured
+    with _stream(service.ws_url, replay.reader, token=TOKEN) as client:
+        assert client.wait_connected(10), client.fatal_error
+        welcome = client.welcome
+        client.send_packet(replay.poll())
+        t_obs = clock.now()
+        rid = client.request(t_obs)
+        assert client.wait(10)
+        [chunk] = client.poll()
+        assert chunk.request_id == rid and chunk.observation_time_s == pytest.approx(t_obs)
+        assert chunk.actions.shape == (welcome["horizon"], 6)
+        assert np.all(np.isfinite(chunk.actions))
+        assert chunk.control_dt_s == pytest.approx(1 / welcome["control_rate_hz"])
+        assert chunk.timings["rtt_ms"] > 0 and "compute_ms" in chunk.timings
+    replay.close()
+
+
+def test_wrong_token_is_refused_for_good(service, episode) -> None:
+    with EpisodeReader(episode) as r, _stream(service.ws_url, r, token="wrong-token-xyz") as c:
+        assert not c.wait_connected(5)
+        assert "4401" in (c.fatal_error or "")
+
+
+class _LoggingArm(KinematicArm):
+    """Records when it was commanded and held (wall clock)."""
+
+    def __init__(self, clock) -> None:
+        super().__init__(clock)
+        self.command_times: list[float] = []
+        self.hold_times: list[float] = []
+
+    def command(self, target) -> None:
+        super().command(target)
+        self.command_times.append(self.clock.now())
+
+    def hold(self) -> None:
+        super().hold()
+        self.hold_times.append(self.clock.now())
+
+
+def test_server_killed_mid_run_watchdog_holds_and_client_reconnects(bundle, episode) -> None:
+    srv = Uvicorn(bundle, _free_port()).start()
+    clock = WallClock()
+    arm = _LoggingArm(clock)
+    safety = SafetyLayer(arm, clock)
+    replay = EpisodeReplay(episode, clock, start_s=clock.now() - 2.0)
+    client = _stream(srv.ws_url, replay.reader, token=TOKEN).start()
+    ex = Executor(safety, client, clock, h=2, request_timeout_s=0.5)
+    done = threading.Event()
+
+    def run() -> None:
+        try:
+            ex.run(duration_s=6.0, before_tick=lambda t: client.send_packet(replay.poll()))
+        finally:
+            done.set()
+
+    try:
+        assert client.wait_connected(10)
+        worker = threading.Thread(target=run, daemon=True)
+        worker.start()
+        time.sleep(1.5)
+        executed_before = ex.stats.executed
+        assert executed_before >= 10
+        killed_at = clock.now()
+        srv.stop()
+        time.sleep(1.0)
+        # The last command before the holds; the watchdog's deadline is one period later.
+        last_cmd = max(t for t in arm.command_times if t < killed_at + 0.6)
+        holds_after = [t for t in arm.hold_times if t > last_cmd]
+        assert holds_after, "the watchdog never held the arm"
+        assert holds_after[0] - (last_cmd + safety.period_s) <= safety.period_s
+        assert not client.connected
+        srv = Uvicorn(bundle, srv.port).start()
+        assert client.wait_connected(10)
+        assert done.wait(15)
+        assert client.stats.connects == 2
+        assert any(t > holds_after[0] + 0.2 for t in arm.command_times), "no actions after restart"
+        assert ex.stats.executed > executed_before
+    finally:
+        ex.stop()
+        client.close()
+        with contextlib.suppress(Exception):
+            srv.stop()
+        replay.close()
+
+
+def test_wrong_path_is_a_clear_fatal_error(service, episode) -> None:
+    url = service.ws_url.replace("/v1/stream", "/v1/nowhere")
+    with EpisodeReader(episode) as r, _stream(url, r, token=TOKEN) as c:
+        assert not c.wait_connected(5)
+        assert "HTTP 40" in (c.fatal_error or "") or "4404" in (c.fatal_error or "")

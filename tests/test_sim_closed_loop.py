@@ -1,0 +1,158 @@
+"""The simulator in closed loop with the real service: `ht_service` under uvicorn on
+127.0.0.1 serving a real ONNX bundle, driven through the client's streaming client, executor
+and safety layer (`ht sim eval`'s code path). Killing the server mid-episode makes the watchdog
+hold the simulated arm within one control period of its deadline, and the client reconnects
+and the arm moves again when the server returns."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import socket
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")  # before MuJoCo is first imported
+pytest.importorskip("mujoco")
+
+from client.sim.evaluate import run_policy_episode, stream_url
+from client.sim.tasks import make_task
+
+DEFAULT_BUNDLE = Path(__file__).resolve().parents[1] / "ht_service/data/default_bundle"
+RENDER = (48, 64)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory) -> Path | None:
+    """The committed default bundle when there is one (no torch needed), else a tiny one."""
+    if (DEFAULT_BUNDLE / "manifest.json").exists():
+        return None
+    pytest.importorskip("torch", reason="building a test bundle needs torch")
+    from ht_service.server.testing import make_tiny_bundle
+
+    return make_tiny_bundle(tmp_path_factory.mktemp("b") / "bundle", seed=3)[3]
+
+
+class Uvicorn:
+    """The service on a fixed loopback port, so it can be stopped and started again there."""
+
+    def __init__(self, bundle: Path | None, port: int) -> None:
+        self.bundle, self.port = bundle, port
+        self._server = None
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> Uvicorn:
+        import uvicorn
+
+        from ht_service.server.app import create_app
+        from ht_service.server.settings import Settings
+        from ht_service.server.testing import wait_ready
+
+        app = create_app(Settings(bundle=self.bundle))
+        config = uvicorn.Config(
+            app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="on"
+        )
+        self._server = uvicorn.Server(config)
+        self._thread = threading.Thread(target=self._server.run, daemon=True)
+        self._thread.start()
+        t0 = time.monotonic()
+        while not self._server.started:
+            assert self._thread.is_alive() and time.monotonic() - t0 < 60, "uvicorn did not start"
+            time.sleep(0.01)
+        wait_ready(self.url)
+        return self
+
+    def stop(self) -> None:
+        self._server.should_exit = True
+        self._server.force_exit = True
+        self._thread.join(10)
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+
+def test_stream_url_forms():
+    assert stream_url("http://127.0.0.1:8000") == "ws://127.0.0.1:8000/v1/stream"
+    assert stream_url("https://h/") == "wss://h/v1/stream"
+    assert stream_url("ws://h:1/v1/stream") == "ws://h:1/v1/stream"
+    with pytest.raises(ValueError, match="server"):
+        stream_url("127.0.0.1:8000")
+
+
+def test_closed_loop_episode_through_the_real_service_completes(bundle, tmp_path):
+    srv = Uvicorn(bundle, _free_port()).start()
+    task = make_task("spatula", render_size=RENDER)
+    try:
+        r = run_policy_episode(
+            task, 0, "test", srv.url, duration_s=2.0, out_path=tmp_path / "rollout.h5"
+        )
+    finally:
+        srv.stop()
+        task.close()
+    m = r.metrics
+    assert r.steps == 61  # 2 s at 30 Hz, both ends included
+    assert m["executed"] >= 50 and m["requests"] >= 20 and m["stale_replies"] == 0
+    assert m["latency_p50_s"] is not None
+    assert 0.0 <= r.reward <= 1.0 and isinstance(r.success, bool)
+    assert len(task.arm.command_times) >= 40  # the arm really was driven
+    json.dumps(r.to_dict())  # the report is JSON-able
+    from ht_service.episodes import validate_folder
+
+    (summary,) = validate_folder(tmp_path)
+    assert summary.ok and summary.n_frames >= 55, summary
+
+
+def test_server_killed_mid_episode_watchdog_holds_then_client_reconnects(bundle):
+    srv = Uvicorn(bundle, _free_port()).start()
+    task = make_task("spoon", render_size=RENDER)
+    events: dict = {}
+
+    def on_tick(info) -> None:
+        nonlocal srv
+        t = info.time_s
+        if "killed" not in events and t >= 1.0:
+            srv.stop()
+            events["killed"] = t
+        elif "killed" in events and "restarted" not in events and t >= events["killed"] + 0.5:
+            srv = Uvicorn(bundle, srv.port).start()
+            events["restarted"] = t
+
+    try:
+        r = run_policy_episode(
+            task,
+            1,
+            "train",
+            srv.url,
+            duration_s=4.0,
+            on_tick=on_tick,
+            executor_kwargs={"sync_timeout_s": 0.3, "request_timeout_s": 0.3},
+            stream_kwargs={"backoff_initial_s": 0.05, "backoff_max_s": 0.2},
+        )
+    finally:
+        with contextlib.suppress(Exception):
+            srv.stop()
+        task.close()
+    arm = task.arm
+    killed, restarted = events["killed"], events["restarted"]
+    period = 1 / 30
+    # The watchdog: the first hold after the last command issued before the kill comes no
+    # later than one control period after that command's deadline (command time + period).
+    last_cmd = max(t for t in arm.command_times if t <= killed + 0.5)
+    holds = [t for t in arm.hold_times if t > last_cmd]
+    assert holds, "the watchdog never held the arm"
+    assert holds[0] - (last_cmd + period) <= period + 1e-9
+    assert r.metrics["safety_interventions"].get("watchdog", 0) >= 1
+    # Reconnected: a second connection, and the arm is commanded again after the restart.
+    assert r.metrics["connects"] == 2
+    assert any(t > restarted for t in arm.command_times), "no commands after the restart"
