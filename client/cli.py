@@ -76,6 +76,10 @@ def _add_rig_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--audio-dtype", default="int16", choices=("int16", "int32", "float32"))
     p.add_argument("--camera", default="none", help="none | opencv[:INDEX] | realsense[:SERIAL]")
     p.add_argument("--duration", type=float, default=None, help="seconds of control")
+    p.add_argument(
+        "--safety", type=Path, default=None,
+        help="JSON file of SafetyConfig fields overriding the defaults (docs/client.md)",
+    )  # fmt: skip
 
 
 def _camera(spec: str, clock: Clock) -> SensorSource | None:
@@ -152,10 +156,15 @@ def build_rig(args: argparse.Namespace) -> Rig:
     return Rig(arm, sensors, clock, tool)
 
 
-def _safety(rig: Rig):
-    from client.safety import SafetyLayer
+def _safety(rig: Rig, config_path: Path | None = None):
+    import json
 
-    safety = SafetyLayer(rig.arm, rig.clock, tool=rig.tool)
+    from client.safety import SafetyConfig, SafetyLayer
+
+    config = None
+    if config_path is not None:
+        config = SafetyConfig.from_dict(json.loads(Path(config_path).read_text()))
+    safety = SafetyLayer(rig.arm, rig.clock, config, tool=rig.tool)
     if not rig.simulated_time:
         # A hung main loop (network, a stuck device) must still get the arm held.
         safety.start_watchdog_thread()
@@ -169,7 +178,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     token = args.token if args.token is not None else os.environ.get("HT_TOKEN")
     rig = build_rig(args)
-    safety = _safety(rig)
+    safety = _safety(rig, args.safety)
     s = rig.sensors
     stream = StreamClient(
         args.server,
@@ -183,7 +192,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     writer = None
     code = 0
     try:
-        if not stream.wait_connected(args.connect_timeout):
+        deadline = time.monotonic() + args.connect_timeout
+        while not (stream.wait_connected(0.1) or STOP() or time.monotonic() > deadline):
+            if stream.fatal_error is not None:
+                break
+        if STOP():
+            return 130
+        if not stream.connected:
             reason = stream.fatal_error or f"no session within {args.connect_timeout} s"
             print(
                 f"ht-client: cannot reach the policy server at {args.server}: {reason}",
@@ -213,9 +228,13 @@ def cmd_run(args: argparse.Namespace) -> int:
                     "server": args.server,
                     "bundle_id": welcome.get("bundle_id"),
                     "h": h,
+                    "safety": safety.config.to_dict(),
                 },
             )
-        should_stop = (lambda: rig.task.done()) if rig.task is not None else None
+
+        def should_stop() -> bool:
+            return STOP() or (rig.task is not None and rig.task.done())
+
         stats = run_policy(
             safety,
             s,
@@ -230,7 +249,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             status=None if args.quiet else StatusLine(),
         )
         success = reward = None
-        if rig.task is not None:
+        if STOP():
+            code = 130
+        elif rig.task is not None:
             success, reward = bool(rig.task.success()), float(rig.task.reward())
             print(f"task {args.task}: success {success}, reward {reward:.3f}")
         print(
@@ -251,9 +272,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         safety.stop("ht-client run finished")
         stream.close()
         if writer is not None:
-            # Interrupted or stopped: keep what was recorded, marked as not successful.
-            kept = finish_recording(writer, None if code == 130 else False)
-            print(f"recorded (incomplete run) {kept}")
+            # Stopped by the safety layer or forced: keep what was recorded if it is consistent.
+            try:
+                kept = finish_recording(writer, None if code == 130 else False)
+                print(f"recorded (incomplete run) {kept}")
+            except Exception as exc:
+                writer.abort()
+                print(f"ht-client: recording discarded: {exc}", file=sys.stderr)
         rig.close()
     return code
 
@@ -266,7 +291,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     if args.arm == "sim":
         args.realtime = True  # a person is driving: simulated time must follow the wall clock
     rig = build_rig(args)
-    safety = _safety(rig)
+    safety = _safety(rig, args.safety)
     teleop = make_teleop(args.teleop)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -278,7 +303,12 @@ def cmd_record(args: argparse.Namespace) -> int:
         setting=args.setting,
         control_rate_hz=rig.arm.control_rate_hz,
         mic_latency_s=args.mic_latency,
-        metadata={"source": "ht-client record", "teleop": args.teleop, "arm": args.arm},
+        metadata={
+            "source": "ht-client record",
+            "teleop": args.teleop,
+            "arm": args.arm,
+            "safety": safety.config.to_dict(),
+        },
     )
     if args.teleop == "keyboard":
         print(KEY_HELP, file=sys.stderr)
@@ -293,13 +323,16 @@ def cmd_record(args: argparse.Namespace) -> int:
             writer=writer,
             duration_s=args.duration,
             status=None if args.quiet else StatusLine(),
+            should_stop=STOP,
         )
         success = teleop.success
-        if rig.task is not None:
+        if STOP():
+            success, code = None, 130
+        elif rig.task is not None:
             success = bool(rig.task.success())
         print(f"recorded {steps} steps: {finish_recording(writer, success)}")
-    except KeyboardInterrupt:
-        print(f"interrupted; kept {finish_recording(writer, None)}")
+    except KeyboardInterrupt:  # a second signal: the episode may be cut mid-step
+        writer.abort()
         code = 130
     except SafetyStopError as exc:
         print(f"ht-client: safety stop: {exc}", file=sys.stderr)
@@ -361,15 +394,37 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _terminate(signum: int, frame: Any) -> None:
-    # SIGTERM takes the same path as Ctrl-C: the arm is stopped and the recording kept.
-    raise KeyboardInterrupt(f"signal {signum}")
+class StopRequest:
+    """Ctrl-C / SIGTERM set a flag the control loops check every tick, so the arm is stopped
+    and the episode finished between two steps, never with an exception thrown into the middle
+    of a write. A second signal forces a KeyboardInterrupt."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.signum: int | None = None
+
+    def __call__(self) -> bool:
+        return self.event.is_set()
+
+    def handle(self, signum: int, frame: Any) -> None:
+        if self.event.is_set():
+            raise KeyboardInterrupt(f"signal {signum} (second)")
+        self.signum = signum
+        self.event.set()
+
+    def install(self) -> None:
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, self.handle)
+            signal.signal(signal.SIGTERM, self.handle)
+
+
+STOP = StopRequest()
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _terminate)
+    STOP.event.clear()
+    STOP.install()
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",

@@ -181,10 +181,10 @@ class Executor:
         sync_timeout_s: float = 2.0,
         on_tick: Callable[[TickInfo], None] | None = None,
     ) -> None:
-        """`sync=True` (simulated clocks only): when a request is outstanding, wait (wall time,
-        up to `sync_timeout_s`, once per request) for its reply before the next tick, so the
-        simulation does not run ahead of a policy server and episodes are repeatable: the
-        round trip then costs no simulated time."""
+        """`sync=True` (simulated clocks only): right after each request, wait (wall time, up
+        to `sync_timeout_s`) for its reply, before the simulation advances, so it never runs
+        ahead of a policy server, the server sees exactly the sensors up to the observation
+        time, and episodes are repeatable: the round trip costs no simulated time."""
         if h < 1:
             raise ValueError(f"h must be >= 1, got {h}")
         self.safety = safety
@@ -206,7 +206,6 @@ class Executor:
         self._fresh = 0  # actions of the current chunk executed so far
         self._outstanding: tuple[int | str, float, float] | None = None  # id, t_obs, sent at
         self._warned_horizon: tuple[int, int] | None = None
-        self._sync_waited: int | str | None = None
         self._stop = threading.Event()
 
     # -- one control period ---------------------------------------------------------------
@@ -216,21 +215,7 @@ class Executor:
         stats = self.stats
         stats.ticks += 1
         stats.tick_times_s.append(now)
-        out = self._outstanding
-        if self.sync and out is not None and self._sync_waited != out[0]:
-            # Once per request, and not while the link is down: a dead server must not stall
-            # the simulation (the watchdog then holds the arm, as on a robot).
-            self._sync_waited = out[0]
-            if getattr(self.policy, "connected", True):
-                self.policy.wait(self.sync_timeout_s)
-        for reply in self.policy.poll():
-            self._accept(reply, now)
-        take_failed = getattr(self.policy, "take_failed", None)
-        if take_failed is not None:
-            failed = take_failed()
-            if self._outstanding is not None and self._outstanding[0] in failed:
-                stats.request_errors += 1
-                self._outstanding = None  # asked again below, with this tick's observation
+        self._receive(now)
 
         state = self.safety.arm.state()
         action = requested = None
@@ -256,7 +241,12 @@ class Executor:
         if step is None:
             self.safety.check_watchdog(now)
 
-        self._maybe_request(now)
+        if self._maybe_request(now) and self.sync and getattr(self.policy, "connected", True):
+            # Simulated time stands still until the reply is in (or the wait times out; not
+            # while the link is down, so a dead server cannot stall the simulation and the
+            # watchdog holds the arm as on a robot). The request then costs no simulated time.
+            self.policy.wait(self.sync_timeout_s)
+            self._receive(now)
         info = TickInfo(now, state, action, requested, step, req_id, index)
         if self.on_tick is not None:
             self.on_tick(info)
@@ -350,18 +340,30 @@ class Executor:
             self._index += 1
             self.stats.dropped_due += 1
 
-    def _maybe_request(self, now: float) -> None:
+    def _receive(self, now: float) -> None:
+        for reply in self.policy.poll():
+            self._accept(reply, now)
+        take_failed = getattr(self.policy, "take_failed", None)
+        if take_failed is not None:
+            failed = take_failed()
+            if self._outstanding is not None and self._outstanding[0] in failed:
+                self.stats.request_errors += 1
+                self._outstanding = None  # asked again at the next tick, with a new observation
+
+    def _maybe_request(self, now: float) -> bool:
+        """Request the next chunk if it is time to; True when a request went out."""
         out = self._outstanding
         if out is not None:
             if now - out[2] < self.request_timeout_s:
-                return
+                return False
             self.stats.request_timeouts += 1
             log.warning("no reply to request %r after %.3f s: asking again", out[0], now - out[2])
         elif self._chunk is not None and self._fresh < self.h and self._index < self._chunk.horizon:
-            return
+            return False
         req_id = self.policy.request(now)
         self.stats.requests += 1
         self._outstanding = (req_id, now, now)
+        return True
 
     def _check_horizon(self, horizon: int) -> None:
         p95 = self.stats.latency_quantile_s(0.95)

@@ -165,6 +165,7 @@ def run_teleop(
     writer,
     duration_s: float | None = None,
     status: StatusLine | None = None,
+    should_stop: Callable[[], bool] | None = None,
 ) -> int:
     """Record one demonstration: every control period, the teleop action goes through the
     safety layer, and the pose, the executed (clamped) action and the sensors are written.
@@ -172,7 +173,7 @@ def run_teleop(
     dt = safety.period_s
     t0 = clock.now()
     k = 0
-    while not teleop.finished:
+    while not teleop.finished and not (should_stop is not None and should_stop()):
         t = t0 + k * dt
         if duration_s is not None and t - t0 > duration_s + 1e-9:
             break

@@ -127,6 +127,19 @@ class SafetyConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_dict(cls, d: dict) -> SafetyConfig:
+        """From `to_dict()` output or a partial dict (missing keys keep their defaults)."""
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown safety settings {unknown}; known: {sorted(known)}")
+        kw = dict(d)
+        for key in ("workspace_min_m", "workspace_max_m"):
+            if key in kw:
+                kw[key] = tuple(float(v) for v in kw[key])
+        return cls(**kw)
+
 
 class SafetyStopError(RuntimeError):
     """The safety layer stopped the arm; no further commands are accepted."""

@@ -253,10 +253,18 @@ class StreamClient:
     # -- sending (control-loop thread) -------------------------------------------------------
 
     def send_packet(self, packet: SensorPacket) -> None:
-        for block in packet.audio:
-            self.send_audio(block)
-        for frame in packet.frames:
-            self.send_frame(frame)
+        """Audio blocks and frames in capture-time order, each frame before the audio that
+        follows it (what the server's tick mode expects; harmless in request mode)."""
+        items: list[tuple[float, int, AudioBlock | CameraFrame]] = [
+            (f.capture_time_s, 0, f) for f in packet.frames
+        ]
+        items += [(b.capture_time_s, 1, b) for b in packet.audio]
+        items.sort(key=lambda it: (it[0], it[1]))
+        for _, kind, item in items:
+            if kind == 0:
+                self.send_frame(item)
+            else:
+                self.send_audio(item)
 
     def send_audio(self, block: AudioBlock) -> None:
         samples = np.asarray(block.samples)
@@ -391,13 +399,18 @@ class StreamClient:
                 return
 
     async def _sleep_or_close(self, delay: float) -> bool:
-        """Sleep for the backoff; True when close() was called meanwhile."""
-        try:
-            item = await asyncio.wait_for(self._outbox.get(), timeout=delay)
-        except TimeoutError:
-            return False
-        # Anything else queued while disconnected is dropped: the history re-sends it.
-        return item is None
+        """Sleep for the backoff; True when close() was called meanwhile. Anything else queued
+        while disconnected is dropped: the history re-sends what a new session needs."""
+        loop = asyncio.get_running_loop()
+        end = loop.time() + delay
+        while (remaining := end - loop.time()) > 0:
+            try:
+                item = await asyncio.wait_for(self._outbox.get(), timeout=remaining)
+            except TimeoutError:
+                return False
+            if item is None:
+                return True
+        return False
 
     def _hello(self) -> dict:
         msg: dict[str, Any] = {
@@ -594,16 +607,24 @@ class StreamClient:
                 self.stats.rtt_s.append(rtt)
                 timings["rtt_ms"] = rtt * 1e3
             self.stats.last_timings = timings
+            try:
+                chunk = ActionChunk(
+                    request_id=latest.request_id,
+                    observation_time_s=float(msg["observation_time"]),
+                    actions=np.asarray(msg["actions"], dtype=np.float64),
+                    control_dt_s=(
+                        None if msg.get("control_dt_s") is None else float(msg["control_dt_s"])
+                    ),
+                    timings=timings,
+                )
+            except (KeyError, TypeError, ValueError) as exc:
+                # A malformed reply is the server's bug: fail the request, keep the session.
+                log.error("stream: malformed chunk for request %r: %s", latest.request_id, exc)
+                self.stats.errors["bad_chunk"] += 1
+                self._failed.append(latest.request_id)
+                self._reply_event.set()
+                return
             self.stats.chunks += 1
-            chunk = ActionChunk(
-                request_id=latest.request_id,
-                observation_time_s=float(msg["observation_time"]),
-                actions=np.asarray(msg["actions"], dtype=np.float64),
-                control_dt_s=(
-                    None if msg.get("control_dt_s") is None else float(msg["control_dt_s"])
-                ),
-                timings=timings,
-            )
             self._replies.append(chunk)
             self._reply_event.set()
 

@@ -42,6 +42,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
             check_episodes=_episode_paths(args.check_episodes or []),
             tol=args.tol,
             overwrite=args.force,
+            random_only=args.random_only,
         )
     except ExportError as exc:
         print(f"ht export: {exc}", file=sys.stderr)
@@ -177,7 +178,13 @@ def register(subparsers: Any) -> None:
         "--check-episodes",
         nargs="*",
         metavar="EP",
-        help="episode files or folders for the ORT-vs-torch check on real inputs",
+        help="episode files or folders for the ORT-vs-torch check on real inputs "
+        "(default: the run's own validation episodes)",
+    )
+    p.add_argument(
+        "--random-only",
+        action="store_true",
+        help="allow the check on random inputs alone when no episode is available",
     )
     p.add_argument("--tol", type=float, default=1e-4, help="max abs action difference allowed")
     p.add_argument("--force", action="store_true", help="replace an existing bundle folder")

@@ -76,7 +76,8 @@ class EpisodeWriter:
 
     Use as a context manager: an exception inside the block aborts (the temporary file is
     removed); leaving the block normally without calling :meth:`finish` finishes the episode
-    with ``success=None``, because recorded data is worth keeping.
+    with ``success=None``, because recorded data is worth keeping (an episode without a single
+    control step is discarded).
     """
 
     def __init__(
@@ -180,8 +181,8 @@ class EpisodeWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         if self._closed:
             return
-        if exc_type is not None:
-            self.abort()
+        if exc_type is not None or self._n_steps == 0:
+            self.abort()  # an exception, or nothing recorded: keep no file
         else:
             self.finish()
 

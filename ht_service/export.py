@@ -37,7 +37,7 @@ from ht_service.bundle import (
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ExportCheck", "ExportError", "export_bundle", "export_run"]
+__all__ = ["ExportCheck", "ExportError", "export_bundle", "export_run", "run_episodes"]
 
 DEFAULT_TOL = 1e-4
 OPSET = 17
@@ -428,15 +428,41 @@ def export_run(
     check_episodes: Sequence[str | Path] = (),
     tol: float = DEFAULT_TOL,
     overwrite: bool = False,
+    random_only: bool = False,
 ) -> Path:
-    """``ht export``: load a run folder (``ht_service.policy.load_run``) and export it."""
+    """``ht export``: load a run folder (``ht_service.policy.load_run``) and export it.
+
+    The check on real inputs uses ``check_episodes``, else the run's own validation episodes.
+    """
     from ht_service.policy import load_run
 
     run = Path(run_dir)
     if not run.is_dir():
         raise ExportError(f"run folder {run} does not exist")
     net, cfg, norm = load_run(run)
+    episodes = list(check_episodes) or run_episodes(run)
+    if not episodes and not random_only:
+        raise ExportError(
+            "no episode files for the ORT-vs-torch check on real inputs: the run's config.json "
+            "names none that exist; pass check_episodes (--check-episodes), or random_only "
+            "(--random-only) to check on random inputs alone"
+        )
     return export_bundle(
-        net, cfg, norm, out_dir, check_episodes=check_episodes, run_dir=run, tol=tol,
+        net, cfg, norm, out_dir, check_episodes=episodes, run_dir=run, tol=tol,
         overwrite=overwrite,
     )  # fmt: skip
+
+
+def run_episodes(run: Path, limit: int = 4) -> list[Path]:
+    """The run's own validation episodes (else training episodes), if they still exist."""
+    try:
+        cfg = json.loads((run / "config.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return []
+    folder = cfg.get("episodes")
+    split = cfg.get("split") or {}
+    if not isinstance(folder, str):
+        return []
+    names = list(split.get("val") or []) + list(split.get("train") or [])
+    found = [Path(folder) / n for n in names if isinstance(n, str) and (Path(folder) / n).is_file()]
+    return found[:limit]

@@ -242,6 +242,10 @@ class FrontendConfig:
                 d[k] = tuple(d[k])
         return cls(**d)
 
+    def __reduce__(self) -> tuple[Any, tuple[dict[str, Any]]]:
+        # The compiled native part is rebuilt from the fields (pickling for worker processes).
+        return (FrontendConfig.from_dict, (self.to_dict(),))
+
     def to_json(self) -> str:
         return json.dumps(self.to_dict())
 

@@ -289,7 +289,11 @@ class BundlePolicy:
             "frames_encoded": float(n),
             "frames_cached": 0.0,
         }
-        return ActResult(actions=actions, timings=timings)
+        real = 1.0
+        if self.uses_audio and samples is not None and rate:
+            window_s = self.audio_window_s or 0.0
+            real = float(min(1.0, len(samples) / (window_s * float(rate)))) if window_s else 1.0
+        return ActResult(actions=actions, timings=timings, audio_real_fraction=real)
 
     def warm_up(self) -> None:
         """Run every graph once so the first real request does not pay for lazy init."""

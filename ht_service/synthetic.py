@@ -3,9 +3,9 @@
 No torch and no simulator: numpy + Pillow + h5py, so the service's tests, the default bundle and
 the training tests can make episodes in milliseconds.
 
-The scene, seen by a top-down camera: a red marker sits left or right of the start position
+The scene, seen by a fixed camera: a red marker sits left or right of the start position
 (only the image tells which), and the tool descends onto a surface whose height is hidden (the
-camera cannot see height). The expert descends until it touches the surface, then slides toward
+camera sees neither the height nor, by default, the tool). The expert descends until it touches the surface, then slides toward
 the marker while turning. Touching starts an impact transient followed by friction noise on the 4
 contact microphones, so only the audio tells when to stop descending and start sliding, and only
 the image tells in which direction. A vision-only policy cannot know the phase; an audio-only
@@ -69,6 +69,9 @@ class SyntheticSpec:
     friction_level: float = 0.08
     impact_level: float = 0.35
     impact_hz: float = 1500.0
+    # draw the tool in the image: off by default, so the phase (descending vs sliding) is only
+    # audible; on, the slide becomes visible after its first step
+    show_tool: bool = False
     impact_decay_s: float = 0.03
     channel_gains: tuple[float, ...] = (1.0, 0.8, 0.6, 0.9)
 
@@ -98,6 +101,8 @@ def _render(
     ms = max(4, h // 8)
     r0 = h // 2 - ms
     img[r0 : r0 + 2 * ms, mc - ms : mc + ms] = (220, 30, 30)
+    if not spec.show_tool:
+        return np.clip(img, 0, 255).astype(np.uint8)
     # tool: a light grey disc at the tool's x (the camera looks down, so height is invisible)
     cx = w / 2 + x_m / 0.2 * (w / 2)
     cy = h / 2 + h / 4

@@ -85,6 +85,7 @@ def test_run_streams_replayed_sensors_executes_chunks_and_records(tmp_path: Path
         np.testing.assert_allclose(executed[:, 0], ids * 1e-4, atol=2e-6)
         assert r.n_audio_samples > 0.8 * RATE and r.n_frames >= 25
         assert r.meta["metadata"]["source"] == "ht-client run"
+        assert r.meta["metadata"]["safety"]["max_step_translation_m"] == 0.01
 
 
 def test_run_without_a_server_fails_clearly(tmp_path: Path, capsys) -> None:

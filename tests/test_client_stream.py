@@ -40,6 +40,7 @@ class ProtocolServer:
         self.sessions: list[dict] = []
         self.hold_replies = False
         self.fail_acts = 0  # answer this many acts with an error first
+        self.malformed_acts = 0  # then this many with a malformed chunk
         self.held: list[tuple] = []
         self._loop: asyncio.AbstractEventLoop | None = None
         self._server = None
@@ -117,6 +118,9 @@ class ProtocolServer:
                     await ws.send(wire.pack({**error, "request_id": msg["request_id"]}))
                     continue
                 reply = self._chunk(msg)
+                if self.malformed_acts > 0:
+                    self.malformed_acts -= 1
+                    reply["actions"] = np.zeros((8, 5), dtype=np.float32)  # wrong shape
                 if self.hold_replies:
                     self.held.append((ws, reply))
                 else:
@@ -454,5 +458,23 @@ def test_an_error_reply_makes_the_executor_ask_again_at_the_next_tick() -> None:
             assert trace == [None, None, (2, 0), (2, 1), (3, 0), (3, 1)]
             assert ex.stats.request_errors == 1 and client.stats.errors["no_frames"] == 1
             assert server.sessions[0]["acts"][:2] == [1, 2]
+    finally:
+        server.kill()
+
+
+def test_a_malformed_chunk_fails_the_request_and_keeps_the_session() -> None:
+    server = ProtocolServer(_free_port()).start()
+    server.malformed_acts = 1
+    try:
+        with _client(server.port) as client:
+            assert client.wait_connected(5)
+            r1 = client.request(0.1)
+            assert client.wait(5)
+            assert client.poll() == [] and client.take_failed() == [r1]
+            assert client.stats.errors["bad_chunk"] == 1
+            r2 = client.request(0.2)
+            assert client.wait(5)
+            [chunk] = client.poll()
+            assert chunk.request_id == r2 and client.stats.connects == 1
     finally:
         server.kill()

@@ -214,6 +214,20 @@ def test_cli_validate_and_summary(tmp_path: Path, capsys: pytest.CaptureFixture)
     assert main(["episodes", "validate", str(tmp_path)]) == 1
 
 
+def test_cli_synth(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from ht_service.cli import main
+
+    argv = ["episodes", "synth", str(tmp_path), "--n", "3", "--steps", "12",
+            "--settings", "train_a,test_a", "--audio-dtype", "uint16"]  # fmt: skip
+    assert main(argv) == 0
+    capsys.readouterr()
+    assert main(["episodes", "summary", str(tmp_path), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["usable"] == 3 and summary["steps"] == 36
+    assert summary["settings"] == {"train_a": 2, "test_a": 1}
+    assert summary["audio"] == ["4 ch uint16 @ 32000 Hz"]
+
+
 def test_geometry_conventions() -> None:
     rng = np.random.default_rng(0)
     for _ in range(20):
@@ -284,3 +298,17 @@ def test_synthetic_depends_on_image_and_audio(tmp_path: Path) -> None:
     with EpisodeReader(p) as r, EpisodeReader(q) as s:
         assert r.audio.dtype == np.uint16 and abs(np.median(r.audio) - 2061) < 20
         np.testing.assert_allclose(s.actions[:-1], r.actions[:-1], atol=1e-9)
+
+
+def test_light_modules_do_not_import_torch() -> None:
+    code = (
+        "import sys, ht_service.episodes, ht_service.synthetic, ht_service.geometry, "
+        "ht_service.imaging, ht_service.episodes_cli, ht_service.policy.cli, "
+        "ht_service.policy.config, ht_service.policy.normalization; "
+        "from ht_service.policy import ModelConfig; "
+        "print('torch' in sys.modules)"
+    )
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"

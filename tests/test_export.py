@@ -163,8 +163,16 @@ def test_ht_export_command_on_a_run_folder(tmp_path, episodes) -> None:
         device="cpu",
     )
     out = tmp_path / "bundle"
-    assert ht_main(["export", str(run), "--out", str(out), "--check-episodes", str(folder)]) == 0
+    # no --check-episodes: the run's own validation episodes are the real inputs
+    assert ht_main(["export", str(run), "--out", str(out)]) == 0
     m = json.loads((out / "manifest.json").read_text())
     assert m["training"]["run"] == "run" and m["training"]["epochs_run"] >= 1
     assert {c["inputs"] for c in m["export"]["check"]["cases"]} >= {"real", "random"}
     assert bundle_mod.verify_bundle(out).ok
+    # a run whose episodes are gone: refused unless the user accepts random inputs only
+    cfg_path = run / "config.json"
+    c = json.loads(cfg_path.read_text())
+    cfg_path.write_text(json.dumps(dict(c, episodes=str(tmp_path / "gone"))))
+    assert ht_main(["export", str(run), "--out", str(tmp_path / "b2")]) == 1
+    assert not (tmp_path / "b2").exists()
+    assert ht_main(["export", str(run), "--out", str(tmp_path / "b2"), "--random-only"]) == 0

@@ -93,6 +93,18 @@ def test_config_round_trips_losslessly(name: str) -> None:
     assert normed != cfg.without_normalization() or cfg.norm_mean is None
 
 
+def test_config_pickles_and_hashes() -> None:
+    import copy
+    import pickle
+
+    for cfg in (PAPER, AVID, BYOLA):
+        back = pickle.loads(pickle.dumps(cfg))
+        assert back == cfg and hash(back) == hash(cfg)
+        assert copy.deepcopy(cfg) == cfg
+        assert back.n_bins == cfg.n_bins
+    assert len({PAPER, FrontendConfig.preset("paper16k"), AVID}) == 2
+
+
 def test_with_normalization_applies_per_bin() -> None:
     x = (RNG.standard_normal((40000, 2)) * 3000).astype(np.int16)
     plain = fe.spectrogram(x, 32000, PAPER)
@@ -488,3 +500,35 @@ def test_import_does_not_pull_heavy_modules() -> None:
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_bench_frontend_runs_and_reports_json() -> None:
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ht_service.bench",
+            "frontend",
+            "--json",
+            "--repeats",
+            "3",
+            "--no-references",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["window_shape"] == [1, 200, 128]
+    assert out["ours_full_ms"] > 0 and out["stream_tick_ms"] > 0
+    assert out["tick_cheaper_than_recompute"] == pytest.approx(
+        out["full_recompute_ms"] / out["stream_tick_ms"]
+    )
+    bad = subprocess.run(
+        [sys.executable, "-m", "ht_service.bench", "nope"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert bad.returncode == 2 and "unknown benchmark" in bad.stderr

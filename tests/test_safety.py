@@ -333,3 +333,11 @@ def test_every_commanded_target_satisfies_every_limit(q_offset, delta, scale) ->
     assert np.all(t.ee_pose[:3, 3] >= lo - 1e-4) and np.all(t.ee_pose[:3, 3] <= hi + 1e-4)
     np.testing.assert_allclose(K.fk(t.q, K.FRANKA_HAND_TCP), t.ee_pose, atol=1e-12)
     np.testing.assert_allclose(arm.state().q, t.q)
+
+
+def test_config_roundtrips_through_a_dict() -> None:
+    cfg = SafetyConfig(workspace_min_m=(0.1, -0.3, 0.0), max_translation_speed_m_s=0.1)
+    assert SafetyConfig.from_dict(cfg.to_dict()) == cfg
+    assert SafetyConfig.from_dict({"joint_margin_rad": 0.1}).joint_margin_rad == 0.1
+    with pytest.raises(ValueError, match="unknown safety settings"):
+        SafetyConfig.from_dict({"max_speed": 1})

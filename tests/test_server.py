@@ -8,6 +8,7 @@ three ONNX graphs and the de-normalisation, against the torch model on the same 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import time
 from pathlib import Path
@@ -346,14 +347,19 @@ def test_non_loopback_bind_without_token_is_refused(bundle):
     ServiceState(Settings(bundle=bundle[3], host="0.0.0.0", token=TOKEN)).check_bind()
     ServiceState(Settings(bundle=bundle[3], host="0.0.0.0", allow_remote=True)).check_bind()
     ServiceState(Settings(bundle=bundle[3], host="127.0.0.1")).check_bind()
-    # and the app refuses to start under uvicorn with such a bind
+    # and the app refuses to start under uvicorn with such a bind, or with a bad HT_BUNDLE
     app = create_app(Settings(bundle=bundle[3], host="0.0.0.0"))
+    with pytest.raises(RuntimeError), serve_in_thread(app, timeout_s=10):
+        pass
+    app = create_app(Settings(bundle=bundle[3].parent / "no-such-bundle"))
     with pytest.raises(RuntimeError), serve_in_thread(app, timeout_s=10):
         pass
 
 
 def test_slow_model_does_not_block_liveness(bundle, episodes):
-    app = create_app(Settings(bundle=bundle[3], debug_infer_delay_s=1.0))
+    app = create_app(
+        Settings(bundle=bundle[3], debug_infer_delay_s=1.0, max_sessions=1, hello_timeout_s=0.5)
+    )
     reader = EpisodeReader(episodes[0])
     t_obs, idx, end = _observation(reader, 30)
     body = wire.pack(
@@ -395,11 +401,17 @@ def test_slow_model_does_not_block_liveness(bundle, episodes):
                     await ws.send(wire.pack(msg))
                 for rid in (1, 2, 3):  # 1 runs (slowly); 2 waits and is replaced by 3
                     await ws.send(wire.pack({"type": "act", "request_id": rid}))
-                while len(got) < 5:
+                async with websockets.connect(_ws_url(url)) as second:  # over HT_MAX_SESSIONS
+                    got.append({"second": await _expect_close(second)})
+                while len(got) < 6:
                     got.append(wire.unpack(await asyncio.wait_for(ws.recv(), 20)))
+            async with websockets.connect(_ws_url(url)) as silent:  # no hello in 0.5 s
+                got.append({"silent": await _expect_close(silent)})
             return got
 
         got = asyncio.run(session())
+        assert got.pop(2)["second"][0] == 1013
+        assert got.pop()["silent"] == (4408, "no hello message in time")
         assert got[0]["type"] == "error" and got[0]["code"] == "no_frames"
         assert got[1] == {"type": "pong", "t": 1.25, "server_time": got[1]["server_time"]}
         replies = {(m["type"], m["request_id"]) for m in got[2:]}
@@ -460,3 +472,58 @@ def test_uvicorn_command_line(bundle, tmp_path):
     )  # fmt: skip
     assert out.returncode != 0
     assert b"without a token" in out.stdout + out.stderr
+
+
+def test_settings_from_env_name_the_bad_variable(tmp_path):
+    s = Settings.from_env(
+        {"HT_BUNDLE": str(tmp_path), "HT_TOKEN": TOKEN, "HT_MAX_SESSIONS": "3",
+         "HT_ALLOW_REMOTE": "1", "HT_ORT_THREADS": "2", "HT_DATA_ROOT": str(tmp_path)}
+    )  # fmt: skip
+    assert s.bundle == tmp_path and s.token == TOKEN and s.max_sessions == 3
+    assert s.allow_remote is True and s.ort_threads == 2 and s.data_root == tmp_path
+    assert "token" not in s.public() and s.public()["token_configured"] is True
+    token_file = tmp_path / "token"
+    token_file.write_text(TOKEN + "\n")
+    assert Settings.from_env({"HT_TOKEN_FILE": str(token_file)}).token == TOKEN
+    for env, name in [
+        ({"HT_MAX_SESSIONS": "many"}, "HT_MAX_SESSIONS"),
+        ({"HT_MAX_SESSIONS": "0"}, "HT_MAX_SESSIONS"),
+        ({"HT_ALLOW_REMOTE": "maybe"}, "HT_ALLOW_REMOTE"),
+        ({"HT_TOKEN": "short"}, "HT_TOKEN"),
+        ({"HT_SESSION_IDLE_S": "-1"}, "HT_SESSION_IDLE_S"),
+    ]:
+        with pytest.raises(ValueError, match=name):
+            Settings.from_env(env)
+
+
+def test_vision_only_bundle_serves_without_audio(tmp_path, episodes):
+    net, _cfg, norm, path = make_tiny_bundle(tmp_path / "vo", episodes[:1], variant="vision_only")
+    reader = EpisodeReader(episodes[0])
+    t_obs, idx, _ = _observation(reader, 50)
+    images = np.stack([preprocess(reader.frame(i), ImageSpec(72, 64)) for i in idx])[None]
+    with torch.no_grad():
+        ref = net(torch.from_numpy(images)).numpy()[0] * norm.action_std + norm.action_mean
+    with serve_in_thread(create_app(Settings(bundle=path))) as url:
+        wait_ready(url)
+        body = wire.pack({"audio_rate_hz": 32000, "frames": [reader.jpeg(i) for i in idx]})
+        r = httpx.post(url + "/v1/act", content=body, headers=MSGPACK)
+        assert r.status_code == 200, r.text
+        np.testing.assert_allclose(wire.unpack(r.content)["actions"], ref, atol=1e-5)
+
+        async def run() -> list[dict]:
+            async with websockets.connect(_ws_url(url)) as ws:
+                await ws.send(_hello(mode="tick"))
+                assert wire.unpack(await ws.recv())["uses_audio"] is False
+                frames = [m for m in episode_messages(reader, t_obs) if m["type"] == "frame"]
+                for m in frames:
+                    await ws.send(wire.pack(m))
+                    await asyncio.sleep(0.002)
+                await ws.send(wire.pack({"type": "bye"}))
+                out = []
+                with contextlib.suppress(websockets.ConnectionClosed):
+                    while True:
+                        out.append(wire.unpack(await asyncio.wait_for(ws.recv(), 10)))
+                return out
+
+        chunks = [m for m in asyncio.run(run()) if m["type"] == "chunk"]
+        assert len(chunks) >= 3 and all(c["audio_end_sample"] is None for c in chunks)

@@ -95,7 +95,7 @@ def test_expert_succeeds_in_at_least_95_percent_of_episodes(name, spatula, spoon
 
 @pytest.mark.parametrize(
     ("name", "error_m"),
-    [("spatula", 0.008), ("spatula", -0.008), ("spoon", 0.006), ("spoon", -0.012)],
+    [("spatula", 0.006), ("spatula", -0.008), ("spoon", 0.006), ("spoon", -0.015)],
 )
 def test_misjudging_the_hidden_height_fails(name, error_m, spatula, spoon):
     """A policy that cannot sense the contact (an expert off by a few millimetres) fails:
@@ -287,3 +287,23 @@ def test_realtime_clock_follows_the_wall_clock_and_steps_the_physics():
         assert sum(b.samples.shape[0] for b in blocks) >= int(0.29 * RATE)
     finally:
         task.close()
+
+
+@pytest.mark.parametrize(
+    ("name", "key", "low", "high"),
+    [("spatula", "floor_z", 0.03, 0.07), ("spoon", "depth", 0.045, 0.10)],
+)
+def test_the_camera_cannot_see_the_hidden_height(name, key, low, high):
+    """Same looks, the hidden height at both ends of its range: the start images are the same
+    (the pan's wall and the bowl's rim hide it), so only touch can tell them apart."""
+    images = []
+    for value in (low, high):
+        task = make_task(name, render_size=(120, 160))
+        try:
+            task.reset(4, "train", hidden={key: value})
+            images.append(task.sim.render_rgb().astype(int))
+        finally:
+            task.close()
+    assert np.abs(images[0] - images[1]).max() <= 2
+    with pytest.raises(ValueError, match="unknown keys"):
+        make_task(name, render_size=None).reset(0, hidden={"nope": 1.0})

@@ -156,3 +156,40 @@ def test_server_killed_mid_episode_watchdog_holds_then_client_reconnects(bundle)
     # Reconnected: a second connection, and the arm is commanded again after the restart.
     assert r.metrics["connects"] == 2
     assert any(t > restarted for t in arm.command_times), "no commands after the restart"
+
+
+def test_ht_sim_eval_reports_success_and_reward_per_setting(bundle, tmp_path, capsys):
+    from ht_service.cli import main
+
+    srv = Uvicorn(bundle, _free_port()).start()
+    try:
+        out = tmp_path / "report.json"
+        rc = main(
+            ["sim", "eval", "--task", "spoon", "--server", srv.url, "-n", "1",
+             "--settings", "train,test", "--render", "48x64", "--duration", "0.5",
+             "--out", str(out)]
+        )  # fmt: skip
+    finally:
+        srv.stop()
+    assert rc == 0
+    report = json.loads(out.read_text())
+    assert set(report["per_setting"]) == {"train", "test"}
+    for s in report["per_setting"].values():
+        assert s["episodes"] == 1 and 0.0 <= s["success_rate"] <= 1.0
+        assert len(s["success_ci95"]) == 2 and 0.0 <= s["mean_reward"] <= 1.0
+    assert [e["setting"] for e in report["episodes"]] == ["train", "test"]
+    assert all(e["metrics"]["executed"] > 5 for e in report["episodes"])
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["per_setting"] == report["per_setting"]
+
+
+def test_client_sim_never_imports_torch():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; import client.sim.cli, client.sim.tasks, client.sim.evaluate, "
+        "client.sim.expert, client.sim.runner; assert 'torch' not in sys.modules, 'torch'"
+    )
+    root = Path(__file__).resolve().parents[1]
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=root, timeout=60)

@@ -87,21 +87,21 @@ def test_samples_match_episode_timing(episodes: Path) -> None:
     )
 
 
-def test_loss_falls_and_tiny_model_fits(episodes: Path, tmp_path: Path) -> None:
-    cfg = ModelConfig.tiny(dropout=0.0)
+def _fit(episodes: Path, run: Path, variant: str) -> tuple[list[dict], np.ndarray, float]:
+    """Train the tiny model 20 epochs; return metrics, first-action errors (robot units) on the
+    training episodes and the share of steps whose phase (descend vs slide) is right."""
+    cfg = ModelConfig.tiny(variant, dropout=0.0)
     tcfg = TrainConfig.tiny(epochs=20, patience=50, batch_size=16, lr=3e-3, val_fraction=0.25,
                             aug_p=0.0, num_threads=1)  # fmt: skip
-    rec = train(episodes, tmp_path / "run", cfg, tcfg, progress=False)
-    rows = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
-    assert len(rows) == 20 and rec["stopped"] == "epochs"
-    assert rows[-1]["train_loss"] < 0.2 * rows[0]["train_loss"]  # (H-step chunks past an
-    # unpredictable contact time keep a floor; the first action is what must fit closely)
-    assert (tmp_path / "run" / "loss.png").stat().st_size > 1000
-    # the fit is close on the training episodes, in robot units
-    net, cfg2, norm = load_run(tmp_path / "run")
+    rec = train(episodes, run, cfg, tcfg, progress=False)
+    assert rec["stopped"] == "epochs"
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    net, cfg2, norm = load_run(run)
     assert cfg2 == cfg
-    split = json.loads((tmp_path / "run" / "config.json").read_text())["split"]
-    fcfg = frontend.FrontendConfig.from_dict(norm.frontend).without_normalization()
+    split = json.loads((run / "config.json").read_text())["split"]
+    fcfg = None
+    if cfg.has_audio:
+        fcfg = frontend.FrontendConfig.from_dict(norm.frontend).without_normalization()
     data = [load_episode_data(episodes / n, cfg, fcfg) for n in split["train"]]
     apply_audio_normalization(data, norm, fcfg)
     ds = StepDataset(data, cfg, norm, tcfg)
@@ -109,10 +109,23 @@ def test_loss_falls_and_tiny_model_fits(episodes: Path, tmp_path: Path) -> None:
     with torch.no_grad():
         pred = norm.denormalize_actions(net(b["images"], b["spec"])[:, 0].numpy())
     truth = np.concatenate([d.actions for d in data])
-    err = np.abs(pred - truth)
+    phase = float(np.mean((pred[:, 2] < -0.0025) == (truth[:, 2] < -0.0025)))
+    return rows, np.abs(pred - truth), phase
+
+
+def test_loss_falls_and_tiny_model_fits_with_audio(episodes: Path, tmp_path: Path) -> None:
+    rows, err, phase = _fit(episodes, tmp_path / "avid", "avid")
+    assert len(rows) == 20
+    # (H-step chunks reaching past an unpredictable contact time keep a loss floor; the first
+    # action is what must fit closely)
+    assert rows[-1]["train_loss"] < 0.2 * rows[0]["train_loss"]
+    assert (tmp_path / "avid" / "loss.png").stat().st_size > 1000
     assert err[:, :3].mean() < 0.001  # metres; actions are 5 mm steps
-    # the phase (descend vs slide) is right almost everywhere: it needs the audio
-    assert np.mean((pred[:, 2] < -0.0025) == (truth[:, 2] < -0.0025)) > 0.9
+    assert phase > 0.9  # descend vs slide is right almost everywhere
+    # without audio the phase cannot be known (the camera does not see the contact)
+    vo_rows, _, vo_phase = _fit(episodes, tmp_path / "vo", "vision_only")
+    assert vo_phase < phase - 0.15
+    assert vo_rows[-1]["val_loss"] > 2 * rows[-1]["val_loss"]
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
@@ -163,14 +176,38 @@ def test_byola_pretraining_feeds_the_byola_variant(episodes: Path, tmp_path: Pat
     assert sd["features.0.weight"].shape == (8, 1, 3, 3)
 
 
+def test_byola_augmentations() -> None:
+    from ht_service.policy.byola import ByolaAugment
+
+    cfg = ByolConfig.tiny(mixup_memory=3, running_norm_epochs=1)
+    aug = ByolaAugment(cfg, n_samples_per_epoch=4, generator=torch.Generator().manual_seed(0))
+    xs = [torch.randn(1, 64, 200) * 2 + 5 for _ in range(6)]
+    outs = [aug(x) for x in xs]
+    assert all(o.shape == (1, 64, 200) and torch.isfinite(o).all() for o in outs)
+    assert len(aug.memory) == 3  # FIFO memory is bounded
+    assert aug.n_seen == 4  # running statistics froze after one epoch's worth of samples
+    mean = aug.sum / aug.count
+    assert mean == pytest.approx(5.0, abs=0.1)
+    assert not torch.allclose(outs[1], aug.running_norm(xs[1]))  # mixed and cropped
+
+
 def test_cli_train_and_tsne(episodes: Path, tmp_path: Path) -> None:
+    import shutil
+
     from ht_service.cli import main
     from ht_service.policy.tsne import tsne_figure
 
+    folder = tmp_path / "eps"
+    shutil.copytree(episodes, folder)
+    (folder / "ep_9999.h5").write_bytes(b"\x89HDF\r\n\x1a\n truncated")  # a damaged file
     run = tmp_path / "run"
-    argv = ["train", "--episodes", str(episodes), "--out", str(run), "--config", "tiny",
-            "--epochs", "1", "--threads", "1", "--no-progress"]  # fmt: skip
+    argv = ["train", "--episodes", str(folder), "--out", str(run), "--config", "tiny",
+            "--epochs", "1", "--threads", "1", "--no-progress",
+            "--max-train-episodes", "2"]  # fmt: skip
     assert main(argv) == 0
+    record = json.loads((run / "training.json").read_text())
+    assert len(record["skipped_episodes"]) == 1 and "ep_9999.h5" in record["skipped_episodes"][0]
+    assert (record["n_train_episodes"], record["n_val_episodes"]) == (2, 1)  # 3 train -> 2
     for name in ("model.pt", "last.pt", "config.json", "normalization.json", "metrics.jsonl",
                  "training.json", "loss.png"):  # fmt: skip
         assert (run / name).exists(), name

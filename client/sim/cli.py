@@ -69,6 +69,9 @@ def register(subparsers) -> None:
     ev.add_argument("--render", type=_render_size, default=(480, 640), help="HxW")
     ev.add_argument("--out", type=Path, default=None, help="write the JSON report here")
     ev.add_argument("--record", type=Path, default=None, help="record rollouts to this folder")
+    ev.add_argument(
+        "--duration", type=float, default=None, help="seconds per episode (default: task limit)"
+    )
     ev.set_defaults(func=_cmd_eval)
 
     bench = sub.add_parser("bench", help="ms per control step with and without rendering")
@@ -114,6 +117,9 @@ def _cmd_eval(args) -> int:
     if bad or not settings:
         print(f"--settings must be a comma-separated subset of {SETTINGS}, got {args.settings!r}")
         return 2
+    if args.duration is not None and not args.duration > 0:
+        print(f"--duration must be positive, got {args.duration}")
+        return 2
     if args.render is None:
         print("--render none is not allowed for eval: the policy needs camera frames")
         return 2
@@ -129,6 +135,7 @@ def _cmd_eval(args) -> int:
             token=token,
             h=args.h,
             out_dir=args.record,
+            duration_s=args.duration,
             log=lambda line: print(line, file=sys.stderr, flush=True),
         )
     finally:

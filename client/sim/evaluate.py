@@ -143,6 +143,7 @@ def evaluate(
     token: str | None = None,
     h: int = 2,
     out_dir: str | Path | None = None,
+    duration_s: float | None = None,
     log=None,
 ) -> dict:
     """n closed-loop episodes per setting (seeds seed .. seed+n-1, the same hidden geometry in
@@ -153,7 +154,16 @@ def evaluate(
             path = None
             if out_dir is not None:
                 path = Path(out_dir) / f"{task.name}_{setting}_{seed + k:05d}.h5"
-            r = run_policy_episode(task, seed + k, setting, server, token=token, h=h, out_path=path)
+            r = run_policy_episode(
+                task,
+                seed + k,
+                setting,
+                server,
+                token=token,
+                h=h,
+                out_path=path,
+                duration_s=duration_s,
+            )
             results.append(r)
             if log is not None:
                 log(json.dumps(r.to_dict()))

@@ -84,6 +84,7 @@ class WaypointExpert:
 
 
 PRESS_M = 0.0015  # how far below the known surface the expert aims (a light, steady contact)
+SPOON_PRESS_M = 0.003  # the spoon presses a little harder, so the scoop keeps touching
 SLOW_MPS = 0.015  # final approach speed, over the whole range the surface may be in
 SLOW_ZONE_M = 0.012  # the slow approach starts this far above the highest possible surface
 
@@ -114,7 +115,7 @@ def spoon_waypoints(
     hd = task.hidden
     bz = hd["bottom_z"] + height_error_m
     x0, y0, _ = start[:3, 3]
-    z = bz - PRESS_M
+    z = bz - SPOON_PRESS_M
     return [
         Waypoint((x0, y0, task.rim_z - task.depth_range[0] + SLOW_ZONE_M), speed_mps=0.08),
         Waypoint((x0, y0, z), speed_mps=SLOW_MPS, dwell_s=0.2),

@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -96,6 +97,9 @@ class Simulation:
             j = self.model.joint(f"joint{i + 1}")
             if int(j.qposadr[0]) != i or int(j.dofadr[0]) != i:
                 raise ValueError("the arm's joints must come first in the model (qpos[:7])")
+        # Commands may come from another thread (a safety watchdog on a wall clock in realtime
+        # mode) while the physics steps: the setpoint is guarded.
+        self._lock = threading.RLock()
         self._q_from = self.data.qpos[:7].copy()
         self._q_to = self._q_from.copy()
         self._t0 = 0.0
@@ -157,23 +161,26 @@ class Simulation:
     # -- commands ---------------------------------------------------------------------------
     def command_q(self, q_target: np.ndarray, duration_s: float) -> None:
         """Move the servo setpoint linearly from where it is now to q_target over duration_s."""
-        self._q_from = self.setpoint()
-        self._q_to = np.asarray(q_target, dtype=np.float64).copy()
-        self._t0 = self.time
-        self._t1 = self.time + max(float(duration_s), self.dt)
+        with self._lock:
+            self._q_from = self.setpoint()
+            self._q_to = np.asarray(q_target, dtype=np.float64).copy()
+            self._t0 = self.time
+            self._t1 = self.time + max(float(duration_s), self.dt)
 
     def hold(self) -> None:
         """Freeze the setpoint where it is now."""
-        q = self.setpoint()
-        self._q_from = q
-        self._q_to = q.copy()
-        self._t0 = self._t1 = self.time
+        with self._lock:
+            q = self.setpoint()
+            self._q_from = q
+            self._q_to = q.copy()
+            self._t0 = self._t1 = self.time
 
     def setpoint(self) -> np.ndarray:
-        if self._t1 <= self._t0:
-            return self._q_to.copy()
-        a = min(max((self.time - self._t0) / (self._t1 - self._t0), 0.0), 1.0)
-        return self._q_from + a * (self._q_to - self._q_from)
+        with self._lock:
+            if self._t1 <= self._t0:
+                return self._q_to.copy()
+            a = min(max((self.time - self._t0) / (self._t1 - self._t0), 0.0), 1.0)
+            return self._q_from + a * (self._q_to - self._q_from)
 
     # -- time -------------------------------------------------------------------------------
     def advance_to(self, t_s: float) -> None:

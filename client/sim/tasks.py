@@ -186,8 +186,9 @@ class Task:
     def _monitor(self, sim: Simulation) -> None:
         self.peak_force_n = max(self.peak_force_n, sim.tool_force_n)
 
-    def reset(self, seed: int, setting: str = "train") -> None:
-        """Start episode `seed` in visual setting `setting` ("train" or "test")."""
+    def reset(self, seed: int, setting: str = "train", *, hidden: dict | None = None) -> None:
+        """Start episode `seed` in visual setting `setting` ("train" or "test"). `hidden`
+        overrides entries of the sampled hidden geometry (analysis and tests)."""
         if setting not in SETTINGS:
             raise ValueError(f"setting must be one of {SETTINGS}, got {setting!r}")
         if not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -197,6 +198,13 @@ class Task:
         # Geometry and visuals come from separate streams: the same seed gives the same hidden
         # geometry in both settings, so train/test differ in looks only.
         self.hidden = self._sample_hidden(np.random.default_rng([int(seed), 1]))
+        if hidden:
+            unknown = sorted(set(hidden) - set(self.hidden))
+            if unknown:
+                raise ValueError(f"hidden has unknown keys {unknown}; known: {sorted(self.hidden)}")
+            self.hidden.update({k: float(v) for k, v in hidden.items()})
+            if "depth" in hidden:  # the spoon's bottom follows its depth
+                self.hidden["bottom_z"] = float(self.rim_z - self.hidden["depth"])
         self.visuals = sample_visuals(
             np.random.default_rng([int(seed), 2 if setting == "train" else 3]), setting
         )
@@ -434,7 +442,7 @@ class SpoonTask(Task):
 
     name = "spoon"
     max_duration_s = 14.0
-    force_limit_n = 60.0
+    force_limit_n = 40.0
     depth_range = (0.045, 0.10)  # bowl depth below the rim (hidden), m
     center = (0.55, 0.0)
     rim_z = 0.13

@@ -35,19 +35,23 @@ def _pct(xs: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(xs), q)) if xs else float("nan")
 
 
-def _time(fn: Any, reps: int, warmup: int = 2) -> list[float]:
+def _time_interleaved(fns: dict[str, Any], reps: int, warmup: int = 2) -> dict[str, list[float]]:
+    """Run the candidates alternately (A B A B ...), so a change in machine load (other jobs on a
+    shared machine) hits them alike; returns milliseconds per call for each."""
     for _ in range(warmup):
-        fn()
-    out = []
+        for fn in fns.values():
+            fn()
+    out: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        out.append((time.perf_counter() - t) * 1e3)
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            out[k].append((time.perf_counter() - t) * 1e3)
     return out
 
 
 def _summ(xs: list[float]) -> dict[str, float]:
-    return {"median_ms": _pct(xs, 50), "p90_ms": _pct(xs, 90), "n": len(xs)}
+    return {"median_ms": _pct(xs, 50), "min_ms": min(xs), "p90_ms": _pct(xs, 90), "n": len(xs)}
 
 
 def build_paper_bundle(cache: Path, episodes: list[Path]) -> tuple[Any, Any, Any, Path]:
@@ -104,8 +108,9 @@ def bench_ort_vs_torch(net: Any, bundle: Path, threads: int, reps: int) -> dict[
         ae = policy.embed_audio(spec)
         policy.head_normalized(fe[None], ae)
 
-    t_torch = _time(run_torch, reps)
-    t_ort = _time(run_ort, reps)
+    with torch.inference_mode():
+        times = _time_interleaved({"torch": run_torch, "ort": run_ort}, reps)
+    t_torch, t_ort = times["torch"], times["ort"]
     with torch.inference_mode():
         ref = net(ti, ts).numpy()
     fe = policy.embed_frames(images[0])
@@ -114,7 +119,8 @@ def bench_ort_vs_torch(net: Any, bundle: Path, threads: int, reps: int) -> dict[
         "threads": threads,
         "torch_eager": _summ(t_torch),
         "onnxruntime": _summ(t_ort),
-        "speedup": _pct(t_torch, 50) / _pct(t_ort, 50),
+        "speedup_median": _pct(t_torch, 50) / _pct(t_ort, 50),
+        "speedup_min": min(t_torch) / min(t_ort),
         "max_abs_diff": float(np.max(np.abs(got - ref))),
     }
 
@@ -158,14 +164,15 @@ def bench_cached_tick(bundle: Path, episode: Path, threads: int, reps: int) -> d
         )
         session.compute(t_obs)
 
-    t_unc = _time(uncached, reps)
-    t_cac = _time(cached, reps)
+    times = _time_interleaved({"uncached": uncached, "cached": cached}, reps)
+    t_unc, t_cac = times["uncached"], times["cached"]
     res = session.compute(t_obs)
     return {
         "threads": threads,
         "uncached_forward": _summ(t_unc),
         "cached_tick": _summ(t_cac),
-        "ratio": _pct(t_unc, 50) / _pct(t_cac, 50),
+        "ratio_median": _pct(t_unc, 50) / _pct(t_cac, 50),
+        "ratio_min": min(t_unc) / min(t_cac),
         "tick_frames_cached": res.timings["frames_cached"],
         "tick_breakdown_ms": {k: round(v, 3) for k, v in res.timings.items() if k.endswith("_ms")},
     }
@@ -204,6 +211,7 @@ async def _session(url: str, reader: Any, duration_s: float, lat: list[float], i
                     t0 = pending.pop(msg["request_id"], None)
                     if t0 is not None:
                         lat.append((time.perf_counter() - t0) * 1e3)
+                        info.setdefault("timings", []).append(msg["timings"])
                 elif msg["type"] == "error":
                     info["errors"] = info.get("errors", 0) + 1
                     key = f"error_{msg.get('code')}"
@@ -310,6 +318,10 @@ def bench_sessions(
                 "errors": info.get("errors", 0),
                 "error_codes": {k[6:]: v for k, v in info.items() if k.startswith("error_")},
                 "unanswered": info.get("unanswered", 0),
+                "server_timings_median_ms": {
+                    k: round(float(np.median([t.get(k, 0.0) for t in info["timings"]])), 2)
+                    for k in (info["timings"][0] if info.get("timings") else {})
+                },
                 "load_average_1min": os.getloadavg()[0],
             }
         return {
@@ -333,7 +345,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reps", type=int, default=20)
     parser.add_argument("--duration", type=float, default=8.0, help="seconds per session count")
     parser.add_argument("--sessions", default="1,4,8")
-    parser.add_argument("--workers", type=int, default=1, help="server inference workers")
+    parser.add_argument("--workers", type=int, default=2, help="server inference workers")
+    parser.add_argument(
+        "--server-threads", type=int, default=None,
+        help="server ONNX Runtime threads (default: CPUs / workers)",
+    )  # fmt: skip
     parser.add_argument("--cache", default=None, help="folder for the exported paper bundle")
     args = parser.parse_args(argv)
 
@@ -356,8 +372,9 @@ def main(argv: list[str] | None = None) -> int:
     out["a_ort_vs_torch"] = bench_ort_vs_torch(net, bundle, args.threads, args.reps)
     out["b_cached_tick"] = bench_cached_tick(bundle, episodes[0], args.threads, args.reps)
     counts = [int(x) for x in args.sessions.split(",") if x]
+    server_threads = args.server_threads or max(1, (os.cpu_count() or 1) // args.workers)
     out["c_ws_sessions"] = bench_sessions(
-        bundle, episodes[0], counts, args.duration, args.threads, args.workers
+        bundle, episodes[0], counts, args.duration, server_threads, args.workers
     )
     if args.json:
         print(json.dumps(out, indent=2))
@@ -365,14 +382,17 @@ def main(argv: list[str] | None = None) -> int:
         a, b, c = out["a_ort_vs_torch"], out["b_cached_tick"], out["c_ws_sessions"]
         print(f"model: paper, {out['model']['parameters'] / 1e6:.1f} M parameters")
         print(
-            f"(a) full forward, {a['threads']} threads: torch eager "
-            f"{a['torch_eager']['median_ms']:.1f} ms, ONNX Runtime "
-            f"{a['onnxruntime']['median_ms']:.1f} ms -> {a['speedup']:.2f}x "
-            f"(max abs diff {a['max_abs_diff']:.1e})"
+            f"(a) full forward, {a['threads']} threads, median (min): torch eager "
+            f"{a['torch_eager']['median_ms']:.1f} ({a['torch_eager']['min_ms']:.1f}) ms, "
+            f"ONNX Runtime {a['onnxruntime']['median_ms']:.1f} "
+            f"({a['onnxruntime']['min_ms']:.1f}) ms -> {a['speedup_median']:.2f}x "
+            f"({a['speedup_min']:.2f}x); max abs diff {a['max_abs_diff']:.1e}"
         )
         print(
-            f"(b) uncached forward {b['uncached_forward']['median_ms']:.1f} ms, cached tick "
-            f"{b['cached_tick']['median_ms']:.1f} ms -> {b['ratio']:.2f}x cheaper"
+            f"(b) uncached forward {b['uncached_forward']['median_ms']:.1f} "
+            f"({b['uncached_forward']['min_ms']:.1f}) ms, cached tick "
+            f"{b['cached_tick']['median_ms']:.1f} ({b['cached_tick']['min_ms']:.1f}) ms -> "
+            f"{b['ratio_median']:.2f}x ({b['ratio_min']:.2f}x) cheaper"
         )
         for r in c["results"].values():
             print(
@@ -382,6 +402,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"errors {r['error_codes'] or 0}, {r['unanswered']} unanswered, "
                 f"load {r['load_average_1min']:.1f}"
             )
+            print(f"    server timings (median): {r['server_timings_median_ms']}")
     return 0
 
 

@@ -29,6 +29,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--horizon", type=int, help="H predicted actions (default 8)")
     t.add_argument("--frontend", help="audio frontend preset (default: the config's, paper16k)")
     t.add_argument("--val-fraction", type=float, help="share of episodes held out (default 0.2)")
+    t.add_argument(
+        "--max-train-episodes", type=int, help="use a seeded subset of the training episodes"
+    )
     t.add_argument("--encoders", help="converted R3M/AVID weights (ht policy convert-weights)")
     t.add_argument("--byola", help="BYOL-A encoder weights (ht train-byola output) for byola")
     t.add_argument("--resume", action="store_true", help="continue from RUN/last.pt")
@@ -88,7 +91,7 @@ def _train(args: argparse.Namespace) -> int:
     from ht_service.policy.train import train
 
     overrides = {}
-    for key in ("epochs", "batch_size", "lr", "patience", "val_fraction"):
+    for key in ("epochs", "batch_size", "lr", "patience", "val_fraction", "max_train_episodes"):
         v = getattr(args, key)
         if v is not None:
             overrides[key] = v

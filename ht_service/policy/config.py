@@ -203,6 +203,9 @@ class TrainConfig:
     weight_decay: float = 0.0
     val_fraction: float = 0.2  # share of episodes held out (split by episode)
     min_val_episodes: int = 1
+    # use only this many of the training-split episodes (seeded subset): the paper's data
+    # ablations (50 % of the demonstrations) without moving files; None = all
+    max_train_episodes: int | None = None
     seed: int = 0
     grad_clip: float | None = None
     num_threads: int | None = None  # torch CPU threads (None: torch's default)

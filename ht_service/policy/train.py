@@ -181,6 +181,13 @@ def train(
         train_names, val_names = split_episodes(
             list(by_name), tcfg.val_fraction, tcfg.seed, tcfg.min_val_episodes
         )
+        if tcfg.max_train_episodes is not None and tcfg.max_train_episodes < len(train_names):
+            if tcfg.max_train_episodes <= 0:
+                raise ValueError(
+                    f"max_train_episodes must be positive, got {tcfg.max_train_episodes}"
+                )
+            keep = np.random.default_rng(tcfg.seed + 1).permutation(len(train_names))
+            train_names = sorted(train_names[i] for i in keep[: tcfg.max_train_episodes])
         norm = compute_normalization([by_name[n] for n in train_names], tcfg, fcfg)
     used = [by_name[n] for n in train_names + val_names]
     n_values = sum(0 if d.raw_spec is None else d.raw_spec.size for d in used)
@@ -214,7 +221,6 @@ def train(
     best_val = math.inf
     best_epoch = 0
     bad_epochs = 0
-    best_state: dict[str, torch.Tensor] | None = None
     if state is not None:
         net.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
@@ -224,7 +230,6 @@ def train(
         best_val = float(state["best_val"])
         best_epoch = int(state["best_epoch"])
         bad_epochs = int(state["bad_epochs"])
-        best_state = state.get("best_state")
 
     config_doc = {
         "model": cfg.to_dict(),
@@ -318,7 +323,6 @@ def train(
                 "best_val": best_val,
                 "best_epoch": best_epoch,
                 "bad_epochs": bad_epochs,
-                "best_state": best_state,
                 "model_config": cfg.to_dict(),
                 "train_config": tcfg.to_dict(),
                 "split": {"train": train_names, "val": val_names},

@@ -19,6 +19,7 @@ from ht_service.server.inputs import (
     check_audio_array,
     check_channel_mask,
     check_dtype,
+    check_image,
     check_request_id,
     decode_image,
     frames_list,
@@ -159,7 +160,7 @@ async def _parse_multipart(
             arr = np.frombuffer(data, np.uint8).reshape(h, w, 3)
             frames.append(decode_image(arr, max_pixels, f"frame{i}"))
         else:
-            frames.append(decode_image(data, max_pixels, f"frame{i}"))
+            frames.append(check_image(data, max_pixels, f"frame{i}"))
     mask = check_channel_mask(meta.get("channel_mask"), channels)
     return {
         "samples": samples,
@@ -216,17 +217,26 @@ def install_act(app: FastAPI, state: Any, auth: Any) -> None:
             raise ApiError(400, "bad_audio", "audio is required by this bundle", "audio")
         if parsed["samples"] is not None and parsed["samples"].shape[0] == 0:
             raise ApiError(422, "invalid_value", "audio holds no samples", "audio")
-        try:
-            res = await state.pool.run(
-                "act",
-                policy.act_detailed,
-                parsed["frames"],
-                parsed["samples"],
-                parsed["rate"],
-                parsed["channel_mask"],
+        max_pixels = settings.max_frame_pixels
+
+        def work() -> Any:
+            t0 = time.perf_counter()
+            frames = [
+                decode_image(f, max_pixels, f"frames[{i}]") for i, f in enumerate(parsed["frames"])
+            ]
+            t_decode = (time.perf_counter() - t0) * 1e3
+            res = policy.act_detailed(
+                frames, parsed["samples"], parsed["rate"], parsed["channel_mask"]
             )
+            res.timings["decode_ms"] = res.timings.get("decode_ms", 0.0) + t_decode
+            return res
+
+        try:
+            res = await state.pool.run("act", work)
         except PoolBusy as exc:
             raise ApiError(429, "busy", str(exc)) from None
+        except InputError as exc:
+            raise ApiError(exc.status, exc.code, str(exc), exc.field) from None
         except ValueError as exc:
             raise ApiError(422, "invalid_value", str(exc)) from None
         out = res.value

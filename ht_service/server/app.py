@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import hmac
 import logging
+import os
 import threading
 import time
 from collections.abc import AsyncIterator, Callable
@@ -30,7 +31,10 @@ PolicyFactory = Callable[[Path, Settings], Any]
 def _default_policy_factory(bundle_dir: Path, settings: Settings) -> Any:
     from ht_service.runtime import BundlePolicy
 
-    return BundlePolicy(bundle_dir, threads=settings.ort_threads, verify=False)
+    threads = settings.ort_threads or max(
+        1, min(8, (os.cpu_count() or 1) // settings.infer_workers)
+    )
+    return BundlePolicy(bundle_dir, threads=threads, verify=False)
 
 
 def _is_loopback_addr(addr: Any) -> bool:

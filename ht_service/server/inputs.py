@@ -19,6 +19,7 @@ __all__ = [
     "check_audio_array",
     "check_channel_mask",
     "check_dtype",
+    "check_image",
     "check_request_id",
     "decode_image",
     "frames_list",
@@ -176,11 +177,31 @@ def decode_image(v: Any, max_pixels: int, key: str = "frame") -> np.ndarray:
     return rgb
 
 
-def frames_list(v: Any, n: int, max_pixels: int, key: str = "frames") -> list[np.ndarray]:
+def check_image(v: Any, max_pixels: int, key: str = "frame") -> Any:
+    """Cheap checks for the event loop: a raw frame's shape, or an image file's type and size
+    from its header. The full decode (:func:`decode_image`) happens later, in a worker."""
+    if isinstance(v, np.ndarray):
+        return decode_image(v, max_pixels, key)  # arrays need no decoding
+    if not isinstance(v, (bytes, bytearray, memoryview)):
+        raise InputError(key, f"must be image bytes or a uint8 array, got {type(v).__name__}")
+    from PIL import Image, UnidentifiedImageError
+
+    data = bytes(v)
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            w, h = im.size
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+        raise InputError(key, f"is not a decodable image ({len(data)} bytes): {exc}") from None
+    if w * h > max_pixels:
+        raise InputError(key, f"{w}x{h} exceeds {max_pixels} pixels", 413, "too_large")
+    return data
+
+
+def frames_list(v: Any, n: int, max_pixels: int, key: str = "frames") -> list[Any]:
     if not isinstance(v, (list, tuple)):
         raise InputError(key, f"must be a list of {n} frames, got {type(v).__name__}")
     if len(v) != n:
         raise InputError(
             key, f"must hold {n} frames (oldest first), got {len(v)}", 422, "invalid_value"
         )
-    return [decode_image(f, max_pixels, f"{key}[{i}]") for i, f in enumerate(v)]
+    return [check_image(f, max_pixels, f"{key}[{i}]") for i, f in enumerate(v)]

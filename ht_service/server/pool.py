@@ -9,6 +9,7 @@ latency that no robot can use.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import heapq
 import itertools
@@ -37,10 +38,10 @@ class PoolResult:
 
 
 class InferencePool:
-    """Worker threads fed from a priority queue: chunk computations (``act``/``tick``, priority
-    0) are started before background work (frame encoding, priority 1); FIFO within a priority.
-    A robot's chunk therefore never waits behind a backlog of frame encodes, only behind the
-    jobs already running."""
+    """Worker threads fed from two queues: chunk computations (``act``/``tick``, priority 0)
+    always start before background work (frame encoding, priority 1), FIFO within each. With
+    two or more workers, background jobs may occupy at most ``workers - 1`` of them, so one worker
+    is always free for a robot's chunk: a chunk never waits behind a backlog of frame encodes."""
 
     def __init__(
         self, workers: int, max_queue: int, metrics: Metrics, debug_delay_s: float = 0.0
@@ -51,6 +52,9 @@ class InferencePool:
         self.debug_delay_s = float(debug_delay_s)
         self._cv = threading.Condition()
         self._heap: list[tuple[int, int, Callable[[], None]]] = []
+        self._background: collections.deque[Callable[[], None]] = collections.deque()
+        self._bg_running = 0
+        self._bg_limit = max(1, self.workers - 1)
         self._seq = itertools.count()
         self._closed = False
         self._in_flight = 0
@@ -65,15 +69,31 @@ class InferencePool:
     def in_flight(self) -> int:
         return self._in_flight
 
+    def _next_job(self) -> tuple[Callable[[], None], bool] | None:
+        if self._heap:
+            return heapq.heappop(self._heap)[2], False
+        if self._background and self._bg_running < self._bg_limit:
+            self._bg_running += 1
+            return self._background.popleft(), True
+        return None
+
     def _worker(self) -> None:
         while True:
             with self._cv:
-                while not self._heap and not self._closed:
+                picked = self._next_job()
+                while picked is None and not self._closed:
                     self._cv.wait()
-                if self._closed and not self._heap:
+                    picked = self._next_job()
+                if picked is None:
                     return
-                _, _, job = heapq.heappop(self._heap)
-            job()
+            job, background = picked
+            try:
+                job()
+            finally:
+                if background:
+                    with self._cv:
+                        self._bg_running -= 1
+                        self._cv.notify_all()
 
     async def run(
         self, kind: str, fn: Callable[..., T], *args: Any, priority: int = 0
@@ -127,8 +147,11 @@ class InferencePool:
                     loop.call_soon_threadsafe(settle, value, error)
 
         with self._cv:
-            heapq.heappush(self._heap, (int(priority), next(self._seq), job))
-            self._cv.notify()
+            if priority <= 0:
+                heapq.heappush(self._heap, (int(priority), next(self._seq), job))
+            else:
+                self._background.append(job)
+            self._cv.notify_all()
         value = await fut
         self.metrics.queue_seconds.labels(kind=kind).observe(times[0])
         self.metrics.compute_seconds.labels(kind=kind).observe(times[1])
@@ -138,4 +161,5 @@ class InferencePool:
         with self._cv:
             self._closed = True
             self._heap.clear()
+            self._background.clear()
             self._cv.notify_all()

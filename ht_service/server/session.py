@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from ht_service.runtime import BundlePolicy, select_frame_indices
-from ht_service.server.inputs import InputError, decode_image
+from ht_service.server.inputs import InputError, check_image, decode_image
 
 __all__ = ["FrameEntry", "Hello", "StreamSession", "TickResult"]
 
@@ -144,21 +144,7 @@ class StreamSession:
 
     def _check_header(self, raw: Any) -> None:
         """Cheap check on the loop: a known image type of acceptable size (decode comes later)."""
-        import io
-
-        from PIL import Image, UnidentifiedImageError
-
-        if not isinstance(raw, (bytes, bytearray)):
-            raise InputError("jpeg", f"must be bytes, got {type(raw).__name__}")
-        try:
-            with Image.open(io.BytesIO(raw)) as im:
-                w, h = im.size
-        except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
-            raise InputError(
-                "jpeg", f"is not a decodable image ({len(raw)} bytes): {exc}"
-            ) from None
-        if w * h > self.max_pixels:
-            raise InputError("jpeg", f"{w}x{h} exceeds {self.max_pixels} pixels", 413)
+        check_image(raw, self.max_pixels, "jpeg")
 
     def has_unencoded(self) -> bool:
         with self._lock:
@@ -173,7 +159,8 @@ class StreamSession:
         return None
 
     def default_observation_time(self) -> float:
-        if self.audio_end_time is not None:
+        """The newest audio sample's capture time (the last frame's for a vision-only bundle)."""
+        if self.audio_end_time is not None and self.frontend is not None:
             return self.audio_end_time
         return float(self.last_frame_time or 0.0)
 

@@ -58,8 +58,8 @@ class Settings:
     max_frame_pixels: int = 4096 * 4096  # HT_MAX_FRAME_PIXELS
     max_sessions: int = 16  # HT_MAX_SESSIONS
     max_queue: int = 64  # HT_MAX_QUEUE: inference jobs waiting for a worker
-    infer_workers: int = 1  # HT_INFER_WORKERS: inference thread pool size
-    ort_threads: int | None = None  # HT_ORT_THREADS: ONNX Runtime intra-op threads per graph
+    infer_workers: int = 2  # HT_INFER_WORKERS: inference thread pool size
+    ort_threads: int | None = None  # HT_ORT_THREADS: intra-op threads (None: CPUs / workers)
     hello_timeout_s: float = 10.0  # HT_HELLO_TIMEOUT_S
     session_idle_s: float = 60.0  # HT_SESSION_IDLE_S
     data_root: Path | None = None  # HT_DATA_ROOT: where scoring requests may name episodes

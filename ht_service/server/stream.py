@@ -33,7 +33,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("ht_service.server")
 
 PROTOCOL_VERSION = 1
-MAX_FRAMES_PER_JOB = 2  # background encodes stay short, so a chunk never waits long behind one
+MAX_FRAMES_PER_JOB = 1  # background encodes stay short, so a chunk never waits long behind one
 
 
 class SessionClose(Exception):
@@ -298,12 +298,7 @@ class StreamHandler:
         if samples.shape[0] == 0:
             return
         self.session.push_audio(samples, first, capture_time)
-        due = self.session.due_tick()
-        if due is not None:
-            k, t = due
-            # a tick is started from the receive loop; _request never blocks on inference
-            task = asyncio.ensure_future(self._request(_Req("tick", None, t, k, received)))
-            task.add_done_callback(_log_task_error)
+        self._maybe_tick(received)
 
     def _on_frame(self, msg: dict[str, Any]) -> None:
         assert self.session is not None
@@ -315,6 +310,17 @@ class StreamHandler:
         self.session.add_frame(raw, capture_time)
         if self._encoding is None or self._encoding.done():
             self._encoding = asyncio.ensure_future(self._encode_frames())
+        if not self.session.policy.uses_audio:  # vision-only: frames drive the ticks
+            self._maybe_tick(time.perf_counter())
+
+    def _maybe_tick(self, received: float) -> None:
+        assert self.session is not None
+        due = self.session.due_tick()
+        if due is not None:
+            k, t = due
+            # a tick is started from the receive loop; _request never blocks on inference
+            task = asyncio.ensure_future(self._request(_Req("tick", None, t, k, received)))
+            task.add_done_callback(_log_task_error)
 
     async def _encode_frames(self) -> None:
         """Encode new frames in the background so a chunk request finds them cached."""

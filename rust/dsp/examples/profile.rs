@@ -54,32 +54,6 @@ fn main() {
         "resample 64000: {:.1} us",
         t.elapsed().as_secs_f64() / 200.0 * 1e6
     );
-    let mut planner = realfft::RealFftPlanner::<f64>::new();
-    let fft = planner.plan_fft_forward(1024);
-    let mut a = fft.make_input_vec();
-    let mut b = fft.make_output_vec();
-    let mut s = fft.make_scratch_vec();
-    let t = Instant::now();
-    for _ in 0..n {
-        fft.process_with_scratch(&mut a, &mut b, &mut s).unwrap();
-    }
-    println!(
-        "fft f64: {:.2} us",
-        t.elapsed().as_secs_f64() / n as f64 * 1e6
-    );
-    let mut planner = realfft::RealFftPlanner::<f32>::new();
-    let fft = planner.plan_fft_forward(1024);
-    let mut a = fft.make_input_vec();
-    let mut b = fft.make_output_vec();
-    let mut s = fft.make_scratch_vec();
-    let t = Instant::now();
-    for _ in 0..n {
-        fft.process_with_scratch(&mut a, &mut b, &mut s).unwrap();
-    }
-    println!(
-        "fft f32: {:.2} us",
-        t.elapsed().as_secs_f64() / n as f64 * 1e6
-    );
     let v: Vec<f64> = (0..128).map(|i| 1e-3 * (i + 1) as f64).collect();
     let t = Instant::now();
     let mut acc = 0.0;

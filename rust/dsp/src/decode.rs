@@ -79,6 +79,7 @@ pub fn validate_mask(channels: usize, mask: Option<&[bool]>) -> Result<Vec<usize
     }
 }
 
+#[inline(always)]
 fn mean_fixed<T: Copy, const N: usize>(
     data: &[T],
     dst: &mut [f32],
@@ -94,6 +95,7 @@ fn mean_fixed<T: Copy, const N: usize>(
     }
 }
 
+#[inline(always)]
 fn mean_into<T: Copy>(
     data: &[T],
     channels: usize,
@@ -143,6 +145,34 @@ pub fn downmix(
     decoding: Decoding,
     out: &mut Vec<f32>,
 ) -> Result<()> {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2 (checked above); same operations, same results.
+        return unsafe { downmix_avx2(samples, channels, used, decoding, out) };
+    }
+    downmix_impl(samples, channels, used, decoding, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn downmix_avx2(
+    samples: Samples<'_>,
+    channels: usize,
+    used: &[usize],
+    decoding: Decoding,
+    out: &mut Vec<f32>,
+) -> Result<()> {
+    downmix_impl(samples, channels, used, decoding, out)
+}
+
+#[inline(always)]
+fn downmix_impl(
+    samples: Samples<'_>,
+    channels: usize,
+    used: &[usize],
+    decoding: Decoding,
+    out: &mut Vec<f32>,
+) -> Result<()> {
     if channels == 0 || used.is_empty() {
         return Err(DspError::value("channels=0: need at least one channel"));
     }
@@ -159,6 +189,28 @@ pub fn downmix(
     }
     let start = out.len();
     match samples {
+        Samples::I16(d) if used.len() == channels && channels <= 256 => {
+            // Integer sum first: exact, and bit-identical to summing v / 32768 in f32 (every
+            // partial sum is exactly representable), but much faster.
+            let frames = d.len() / channels;
+            let scale = (1.0 / 32768.0) * (1.0 / channels as f32);
+            out.resize(start + frames, 0.0);
+            let dst = &mut out[start..];
+            match channels {
+                4 => {
+                    for (o, r) in dst.iter_mut().zip(d.chunks_exact(4)) {
+                        let s = r[0] as i32 + r[1] as i32 + r[2] as i32 + r[3] as i32;
+                        *o = s as f32 * scale;
+                    }
+                }
+                _ => {
+                    for (o, r) in dst.iter_mut().zip(d.chunks_exact(channels)) {
+                        let s: i32 = r.iter().map(|&v| v as i32).sum();
+                        *o = s as f32 * scale;
+                    }
+                }
+            }
+        }
         Samples::I16(d) => mean_into(d, channels, used, out, |v| v as f32 * (1.0 / 32768.0)),
         Samples::I32(d) => mean_into(d, channels, used, out, |v| v as f32 * (1.0 / 2147483648.0)),
         Samples::U16(d) => {
@@ -177,6 +229,10 @@ pub fn downmix(
             }
             mean_into(d, channels, used, out, |v| v)
         }
+    }
+    let may_overflow = matches!(samples, Samples::U16(_));
+    if !may_overflow {
+        return Ok(());
     }
     if let Some(pos) = out[start..].iter().position(|v| !v.is_finite()) {
         let bad = out[start + pos];

@@ -108,6 +108,11 @@ impl ResampleKernel {
         })
     }
 
+    /// The filter, phase-major: `new` rows of `taps` coefficients.
+    pub fn coefficients(&self) -> &[f32] {
+        &self.coeffs
+    }
+
     /// True when input and output rates are equal (samples pass through unchanged).
     pub fn is_identity(&self) -> bool {
         self.orig == 1 && self.new == 1 && self.width == 0
@@ -139,6 +144,30 @@ impl ResampleKernel {
     /// so batch and streaming results are bit-identical; the loop runs across outputs (on the
     /// input split into its `orig` polyphase components), which vectorises.
     pub fn compute_groups(&self, x: &[f32], x_start: i64, k0: i64, k1: i64, out: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked above). The AVX2 build does the same
+            // IEEE operations in the same order (no FMA), so results are bit-identical.
+            return unsafe { self.compute_groups_avx2(x, x_start, k0, k1, out) };
+        }
+        self.compute_groups_impl(x, x_start, k0, k1, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn compute_groups_avx2(
+        &self,
+        x: &[f32],
+        x_start: i64,
+        k0: i64,
+        k1: i64,
+        out: &mut [f32],
+    ) {
+        self.compute_groups_impl(x, x_start, k0, k1, out)
+    }
+
+    #[inline(always)]
+    fn compute_groups_impl(&self, x: &[f32], x_start: i64, k0: i64, k1: i64, out: &mut [f32]) {
         if self.is_identity() {
             let off = (k0 - x_start) as usize;
             out.copy_from_slice(&x[off..off + (k1 - k0) as usize]);
@@ -154,9 +183,15 @@ impl ResampleKernel {
             let ng = (k1 - k).min(CHUNK) as usize;
             let base = (k * orig as i64 - self.width as i64 - x_start) as usize;
             let clen = ng + q_max + 1;
+            // Split the input into its polyphase components (zeros past the end of `x`, which
+            // only the unused tail of the last block reads).
+            let full = (x.len().saturating_sub(base) / orig).min(clen);
             for (r, comp) in comps.iter_mut().enumerate() {
                 comp.clear();
-                comp.extend((0..clen).map(|i| x.get(base + i * orig + r).copied().unwrap_or(0.0)));
+                comp.extend(x[base..base + full * orig].chunks_exact(orig).map(|c| c[r]));
+                comp.extend(
+                    (full..clen).map(|i| x.get(base + i * orig + r).copied().unwrap_or(0.0)),
+                );
             }
             let off = (k - k0) as usize * new;
             let dst = &mut out[off..off + ng * new];

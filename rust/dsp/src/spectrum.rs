@@ -2,8 +2,8 @@
 
 use std::sync::Arc;
 
-use realfft::num_complex::Complex;
-use realfft::{RealFftPlanner, RealToComplex};
+use rustfft::num_complex::Complex;
+use rustfft::{Fft, FftPlanner};
 
 use crate::error::{DspError, Result};
 
@@ -287,7 +287,7 @@ pub fn ln_f32_pos(x: f32) -> f32 {
 pub struct SparseBank {
     /// (first bin, offset into `weights`, number of weights) per band.
     pub bands: Vec<(usize, usize, usize)>,
-    pub weights: Vec<f64>,
+    pub weights: Vec<f32>,
 }
 
 impl SparseBank {
@@ -318,13 +318,13 @@ impl SparseBank {
                 for i in 0..*n_mels {
                     let (lo, c, hi) = (pts[i], pts[i + 1], pts[i + 2]);
                     let enorm = if *slaney_norm { 2.0 / (hi - lo) } else { 1.0 };
-                    let row: Vec<f64> = freqs
+                    let row: Vec<f32> = freqs
                         .iter()
                         .map(|&f| {
                             let lower = (f - lo) / (c - lo);
                             let upper = (hi - f) / (hi - c);
                             // librosa stores the weights as float32.
-                            (lower.min(upper).max(0.0) * enorm) as f32 as f64
+                            (lower.min(upper).max(0.0) * enorm) as f32
                         })
                         .collect();
                     let first = row.iter().position(|&w| w != 0.0);
@@ -350,16 +350,25 @@ impl SparseBank {
         SparseBank { bands, weights }
     }
 
-    #[inline]
-    fn apply(&self, power: &[f64], out: &mut [f64]) {
+    #[inline(always)]
+    fn apply(&self, power: &[f32], out: &mut [f32]) {
         for (o, &(start, off, len)) in out.iter_mut().zip(&self.bands) {
             let p = &power[start..start + len];
             let w = &self.weights[off..off + len];
-            let mut acc = 0.0f64;
-            for i in 0..len {
-                acc += p[i] * w[i];
+            // Four partial sums in a fixed pattern: vectorises, and stays deterministic.
+            let mut acc = [0.0f32; 4];
+            let mut pc = p.chunks_exact(4);
+            let mut wc = w.chunks_exact(4);
+            for (pp, ww) in (&mut pc).zip(&mut wc) {
+                for l in 0..4 {
+                    acc[l] += pp[l] * ww[l];
+                }
             }
-            *o = acc;
+            let mut tail = 0.0f32;
+            for (a, b) in pc.remainder().iter().zip(wc.remainder()) {
+                tail += a * b;
+            }
+            *o = ((acc[0] + acc[2]) + (acc[1] + acc[3])) + tail;
         }
     }
 }
@@ -368,7 +377,10 @@ impl SparseBank {
 pub struct Engine {
     pub cfg: SpecConfig,
     window: Vec<f64>,
-    fft: Arc<dyn RealToComplex<f64>>,
+    /// Complex FFT of n_fft / 2 points; a real frame is packed as (even, odd) pairs.
+    fft: Arc<dyn Fft<f64>>,
+    /// exp(-2 pi i k / n_fft) for k in 0..n_fft/2, for the real-FFT split.
+    twiddles: Vec<Complex<f64>>,
     pub bank: SparseBank,
     db_offset: f64,
     norm_mean: Vec<f32>,
@@ -377,11 +389,10 @@ pub struct Engine {
 
 /// Per-thread scratch space for one frame.
 pub struct Worker {
-    buf: Vec<f64>,
-    spec: Vec<Complex<f64>>,
+    buf: Vec<Complex<f64>>,
     scratch: Vec<Complex<f64>>,
-    power: Vec<f64>,
-    bands: Vec<f64>,
+    power: Vec<f32>,
+    bands: Vec<f32>,
     padded: Vec<f32>,
 }
 
@@ -400,7 +411,14 @@ impl Engine {
             let phase = 2.0 * std::f64::consts::PI * i as f64 / cfg.win_length as f64;
             window[left + i] = 0.5 - 0.5 * phase.cos();
         }
-        let fft = RealFftPlanner::<f64>::new().plan_fft_forward(cfg.n_fft);
+        let half = cfg.n_fft / 2;
+        let fft = FftPlanner::<f64>::new().plan_fft_forward(half);
+        let twiddles = (0..half)
+            .map(|k| {
+                let th = -2.0 * std::f64::consts::PI * k as f64 / cfg.n_fft as f64;
+                Complex::new(th.cos(), th.sin())
+            })
+            .collect();
         let bank = SparseBank::build(&cfg);
         let db_offset = match cfg.compression {
             Compression::Db {
@@ -416,6 +434,7 @@ impl Engine {
             cfg,
             window,
             fft,
+            twiddles,
             bank,
             db_offset,
             norm_mean,
@@ -429,9 +448,8 @@ impl Engine {
 
     pub fn worker(&self) -> Worker {
         Worker {
-            buf: self.fft.make_input_vec(),
-            spec: self.fft.make_output_vec(),
-            scratch: self.fft.make_scratch_vec(),
+            buf: vec![Complex::new(0.0, 0.0); self.cfg.n_fft / 2],
+            scratch: vec![Complex::new(0.0, 0.0); self.fft.get_inplace_scratch_len()],
             power: vec![0.0; self.cfg.n_fft / 2 + 1],
             bands: vec![0.0; self.n_bins()],
             padded: Vec::new(),
@@ -440,26 +458,56 @@ impl Engine {
 
     /// Features of one frame (n_fft samples), before the window-wide clamp and normalisation.
     pub fn frame(&self, w: &mut Worker, input: &[f32], out: &mut [f32]) {
-        for ((b, x), win) in w.buf.iter_mut().zip(input).zip(&self.window) {
-            *b = *x as f64 * win;
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked above). The AVX2 build does the same
+            // IEEE operations in the same order (no FMA), so results are bit-identical.
+            return unsafe { self.frame_avx2(w, input, out) };
         }
-        if self
-            .fft
-            .process_with_scratch(&mut w.buf, &mut w.spec, &mut w.scratch)
-            .is_err()
+        self.frame_impl(w, input, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn frame_avx2(&self, w: &mut Worker, input: &[f32], out: &mut [f32]) {
+        self.frame_impl(w, input, out)
+    }
+
+    #[inline(always)]
+    fn frame_impl(&self, w: &mut Worker, input: &[f32], out: &mut [f32]) {
+        // Real FFT of n_fft points as a complex FFT of n_fft / 2 points on (even, odd) pairs,
+        // then the split into the n_fft / 2 + 1 bins, fused with |X|^2.
+        let m = self.cfg.n_fft / 2;
+        for ((b, x), win) in w
+            .buf
+            .iter_mut()
+            .zip(input.chunks_exact(2))
+            .zip(self.window.chunks_exact(2))
         {
-            out.fill(f32::NAN);
-            return;
+            *b = Complex::new(x[0] as f64 * win[0], x[1] as f64 * win[1]);
         }
-        for (p, c) in w.power.iter_mut().zip(&w.spec) {
-            *p = c.re * c.re + c.im * c.im;
+        self.fft.process_with_scratch(&mut w.buf, &mut w.scratch);
+        let z = &w.buf;
+        let z0 = z[0];
+        w.power[0] = ((z0.re + z0.im) * (z0.re + z0.im)) as f32;
+        w.power[m] = ((z0.re - z0.im) * (z0.re - z0.im)) as f32;
+        for k in 1..m {
+            let a = z[k];
+            let b = z[m - k];
+            let e_re = 0.5 * (a.re + b.re);
+            let e_im = 0.5 * (a.im - b.im);
+            let o_re = 0.5 * (a.im + b.im);
+            let o_im = -0.5 * (a.re - b.re);
+            let t = self.twiddles[k];
+            let x_re = e_re + (t.re * o_re - t.im * o_im);
+            let x_im = e_im + (t.re * o_im + t.im * o_re);
+            w.power[k] = (x_re * x_re + x_im * x_im) as f32;
         }
         self.bank.apply(&w.power, &mut w.bands);
         match self.cfg.compression {
             Compression::Db { amin, .. } => {
-                let amin = amin as f64;
                 for (o, v) in out.iter_mut().zip(&w.bands) {
-                    *o = v.max(amin).min(f32::MAX as f64) as f32;
+                    *o = v.max(amin).min(f32::MAX);
                 }
                 let k = 10.0 / std::f32::consts::LN_10;
                 let off = self.db_offset as f32;
@@ -468,9 +516,8 @@ impl Engine {
                 }
             }
             Compression::Ln { eps } => {
-                let eps = eps as f64;
                 for (o, v) in out.iter_mut().zip(&w.bands) {
-                    *o = (v + eps).min(f32::MAX as f64) as f32;
+                    *o = (v + eps).min(f32::MAX);
                 }
                 for o in out.iter_mut() {
                     *o = ln_f32_pos(*o);
@@ -562,7 +609,7 @@ mod tests {
         let bank = SparseBank::build(&paper());
         assert_eq!(bank.bands.len(), 128);
         assert!(bank.weights.len() < 1200, "{} weights", bank.weights.len());
-        let peak = bank.weights.iter().fold(0.0f64, |m, &w| m.max(w));
+        let peak = bank.weights.iter().fold(0.0f32, |m, &w| m.max(w));
         assert!(peak <= 1.0 && peak > 0.9);
     }
 
@@ -659,8 +706,8 @@ mod tests {
         c.filterbank = Filterbank::AvidPairs;
         let bank = SparseBank::build(&c);
         assert_eq!(bank.bands.len(), 257);
-        let power: Vec<f64> = (0..513).map(|i| i as f64).collect();
-        let mut out = vec![0.0f64; 257];
+        let power: Vec<f32> = (0..513).map(|i| i as f32).collect();
+        let mut out = vec![0.0f32; 257];
         bank.apply(&power, &mut out);
         assert_eq!(out[0], 0.0);
         assert_eq!(out[1], 1.5);
