@@ -154,7 +154,11 @@ def test_server_killed_mid_run_watchdog_holds_and_client_reconnects(bundle, epis
     safety = SafetyLayer(arm, clock)
     replay = EpisodeReplay(episode, clock, start_s=clock.now() - 2.0)
     client = _stream(srv.ws_url, replay.reader, token=TOKEN).start()
-    ex = Executor(safety, client, clock, h=2, request_timeout_s=0.5)
+    ticks: list[tuple[float, bool, int]] = []  # (grid time, executed an action, holds so far)
+    ex = Executor(
+        safety, client, clock, h=2, request_timeout_s=0.5,
+        on_tick=lambda info: ticks.append((info.time_s, info.action is not None, arm.holds)),
+    )  # fmt: skip
     done = threading.Event()
 
     def run() -> None:
@@ -170,15 +174,17 @@ def test_server_killed_mid_run_watchdog_holds_and_client_reconnects(bundle, epis
         time.sleep(1.5)
         executed_before = ex.stats.executed
         assert executed_before >= 10
-        killed_at = clock.now()
         srv.stop()
         time.sleep(1.0)
-        # The last command before the holds; the watchdog's deadline is one period later.
-        last_cmd = max(t for t in arm.command_times if t < killed_at + 0.6)
-        holds_after = [t for t in arm.hold_times if t > last_cmd]
-        assert holds_after, "the watchdog never held the arm"
-        assert holds_after[0] - (last_cmd + safety.period_s) <= safety.period_s
         assert not client.connected
+        # On the control grid: the last action (the old chunk bridges a few ticks after the
+        # kill), its deadline one period later, and the first tick that held the arm.
+        done_ticks = list(ticks)
+        last_exec = max(t for t, executed, _ in done_ticks if executed)
+        holds_then = next(n for t, _, n in done_ticks if t == last_exec)
+        first_hold = min(t for t, _, n in done_ticks if t > last_exec and n > holds_then)
+        assert first_hold - (last_exec + safety.period_s) <= safety.period_s + 1e-6
+        holds_after = [t for t in arm.hold_times if t >= first_hold - 0.05]
         srv = Uvicorn(bundle, srv.port).start()
         assert client.wait_connected(10)
         assert done.wait(15)

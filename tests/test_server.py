@@ -497,10 +497,10 @@ def test_settings_from_env_name_the_bad_variable(tmp_path):
 
 
 def test_vision_only_bundle_serves_without_audio(tmp_path, episodes):
-    net, _cfg, norm, path = make_tiny_bundle(tmp_path / "vo", episodes[:1], variant="vision_only")
+    net, cfg, norm, path = make_tiny_bundle(tmp_path / "vo", episodes[:1], variant="vision_only")
     reader = EpisodeReader(episodes[0])
     t_obs, idx, _ = _observation(reader, 50)
-    images = np.stack([preprocess(reader.frame(i), ImageSpec(72, 64)) for i in idx])[None]
+    images = np.stack([preprocess(reader.frame(i), cfg.image) for i in idx])[None]
     with torch.no_grad():
         ref = net(torch.from_numpy(images)).numpy()[0] * norm.action_std + norm.action_mean
     with serve_in_thread(create_app(Settings(bundle=path))) as url:
@@ -527,3 +527,67 @@ def test_vision_only_bundle_serves_without_audio(tmp_path, episodes):
 
         chunks = [m for m in asyncio.run(run()) if m["type"] == "chunk"]
         assert len(chunks) >= 3 and all(c["audio_end_sample"] is None for c in chunks)
+
+
+def test_malformed_fields_close_with_a_reason_never_an_internal_error(server):
+    audio = {"type": "audio", "first_sample_index": 0, "capture_time": 0.0}
+    cases = [
+        dict(audio),  # neither pcm nor samples
+        dict(audio, pcm=b"\0" * 8, samples=np.zeros((1, 4), np.int16)),
+        dict(audio, first_sample_index="zero", pcm=b"\0" * 8),
+        dict(audio, first_sample_index=-5, pcm=b"\0" * 8),
+        dict(audio, capture_time=float("nan"), pcm=b"\0" * 8),
+        dict(audio, samples=np.zeros((4, 3), np.int16)),  # 3 channels, hello said 4
+        dict(audio, samples=np.zeros((4, 4), np.float32)),  # dtype differs from the hello
+        dict(audio, pcm=b"\0" * 8 * 40000),  # over 1 s in one block
+        {"type": "frame", "capture_time": 0.0, "image": np.zeros((4, 4), np.uint8)},
+        {"type": "frame", "capture_time": 0.0, "image": np.zeros((4, 4, 3), np.float32)},
+        {"type": "frame", "capture_time": 0.0},
+        {"type": "act", "request_id": {"nested": 1}},
+        {"type": "act", "request_id": "x" * 500},
+        {"type": "act", "observation_time": "now"},
+        {"type": 7},
+        [1, 2, 3],
+    ]
+
+    async def run() -> list[tuple[int, str]]:
+        out = []
+        for msg in cases:
+            async with websockets.connect(_ws_url(server)) as ws:
+                await ws.send(_hello())
+                assert wire.unpack(await ws.recv())["type"] == "welcome"
+                await ws.send(wire.pack(msg))
+                out.append(await _expect_close(ws))
+        return out
+
+    closes = asyncio.run(run())
+    for msg, (code, reason) in zip(cases, closes, strict=True):
+        assert code in (4400, 4422), (msg, code, reason)
+        assert reason and "Traceback" not in reason
+    assert httpx.get(server + "/healthz").status_code == 200
+
+
+def test_act_bad_fields_get_4xx_json_naming_the_field(server, episodes):
+    reader = EpisodeReader(episodes[0])
+    jpegs = [reader.jpeg(i) for i in range(4)]
+    ok = {"audio": np.zeros((3200, 4), np.int16), "audio_rate_hz": 32000, "frames": jpegs}
+    cases = {
+        "audio_rate_hz": dict(ok, audio_rate_hz=5),
+        "audio": dict(ok, audio=np.zeros((3200, 4, 2), np.int16)),
+        "pcm": dict({k: v for k, v in ok.items() if k != "audio"}, pcm=b"\0" * 7,
+                    audio_channels=4, audio_dtype="int16"),
+        "audio_dtype": dict({k: v for k, v in ok.items() if k != "audio"}, pcm=b"\0" * 8,
+                            audio_channels=4, audio_dtype="float64"),
+        "frames[2]": dict(ok, frames=[*jpegs[:2], b"nope", jpegs[3]]),
+        "frames[0]": dict(ok, frames=[np.zeros((8, 8), np.uint8), *jpegs[1:]]),
+        "channel_mask": dict(ok, channel_mask=[True, False]),
+        "request_id": dict(ok, request_id=[1]),
+        "observation_time": dict(ok, observation_time="soon"),
+    }  # fmt: skip
+    for field, body in cases.items():
+        r = httpx.post(server + "/v1/act", content=wire.pack(body), headers=MSGPACK)
+        assert 400 <= r.status_code < 500, (field, r.status_code, r.text)
+        err = r.json()["error"]
+        assert field.split("[")[0] in (err.get("field") or "") + err["message"], (field, err)
+    r = httpx.post(server + "/v1/act", content=wire.pack(ok), headers=MSGPACK)
+    assert r.status_code == 200

@@ -307,3 +307,20 @@ def test_the_camera_cannot_see_the_hidden_height(name, key, low, high):
     assert np.abs(images[0] - images[1]).max() <= 2
     with pytest.raises(ValueError, match="unknown keys"):
         make_task(name, render_size=None).reset(0, hidden={"nope": 1.0})
+
+
+def test_the_policy_frontend_hears_the_contact(spatula):
+    """Through the real frontend (decoding the uint16 ADC codes with its bias and scale), the
+    spectrogram frames during sliding contact are much louder than during free motion."""
+    frontend = pytest.importorskip("ht_service.frontend")
+    feats, blocks = _record(spatula, 6)
+    audio = np.concatenate([b.samples for b in blocks])
+    force, slip, jspeed = feats.T
+    sliding = np.nonzero((force > 2.0) & (slip > 0.02))[0]
+    free = np.nonzero((force == 0.0) & (jspeed > 0.05))[0]
+    # Window ends (capture-rate samples) well inside each phase.
+    ends = [int(sliding[len(sliding) // 2]) * 64, int(free[len(free) // 2]) * 64]
+    cfg = frontend.FrontendConfig.preset("paper16k")
+    spec = frontend.spectrogram_batch(audio, RATE, cfg, ends)
+    tail = spec[:, 0, -20:, :].mean(axis=(1, 2))  # the last ~0.2 s of each window
+    assert tail[0] - tail[1] > 10.0, tail

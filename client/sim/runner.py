@@ -149,7 +149,10 @@ def summarize(results: list[EpisodeResult]) -> dict:
         out[setting] = {
             "episodes": n,
             "success_rate": round(p, 4),
-            "success_ci95": [round(max(0.0, centre - half), 4), round(min(1.0, centre + half), 4)],
+            "success_ci95": [
+                round(float(max(0.0, centre - half)), 4),
+                round(float(min(1.0, centre + half)), 4),
+            ],
             "mean_reward": round(float(np.mean([r.reward for r in rs])), 4),
         }
     return out

@@ -84,7 +84,15 @@ class Simulation:
             h, w = (int(v) for v in render_size)
             if h <= 0 or w <= 0:
                 raise ValueError(f"render_size must be positive (height, width), got {render_size}")
-            self._renderer = mujoco.Renderer(self.model, h, w)
+            try:
+                self._renderer = mujoco.Renderer(self.model, h, w)
+            except Exception as exc:
+                raise RuntimeError(
+                    f"off-screen rendering failed ({exc}); MuJoCo picks its OpenGL backend when "
+                    f"first imported: set MUJOCO_GL=osmesa (with Debian's libosmesa6) before "
+                    f"anything imports mujoco (MUJOCO_GL is now "
+                    f"{os.environ.get('MUJOCO_GL')!r}), or use render_size=None"
+                ) from exc
         self._next_frame_index = 0
         self._camera_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, "main")
         # Arm joints/actuators are the first seven; the tool is the body named "tool".

@@ -168,11 +168,24 @@ class ServiceState:
             log.exception("bundle failed to load")
 
 
+def _setup_logging() -> None:
+    """Give the service's logger a handler (uvicorn configures only its own), unless the
+    application has configured logging already."""
+    pkg = logging.getLogger("ht_service")
+    if pkg.handlers or logging.getLogger().handlers:
+        return
+    handler = logging.StreamHandler()
+    handler.setFormatter(logging.Formatter("%(levelname)s:     [%(name)s] %(message)s"))
+    pkg.addHandler(handler)
+    pkg.setLevel(logging.INFO)
+
+
 def create_app(
     settings: Settings | None = None, policy_factory: PolicyFactory | None = None
 ) -> FastAPI:
     """Build the app. ``settings`` default to the environment (HT_*); ``policy_factory`` is a
     seam for tests (it must return an object with BundlePolicy's interface)."""
+    _setup_logging()
     settings = settings or Settings.from_env()
     state = ServiceState(settings, policy_factory)
 

@@ -33,15 +33,15 @@ fn main() {
         .map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5)
         .collect();
     let mut out = vec![0.0f32; 128];
-    let n = 20000;
-    let t = Instant::now();
-    for _ in 0..n {
-        e.frame(&mut w, &x, &mut out);
+    let mut best = f64::INFINITY;
+    for _ in 0..400 {
+        let t = Instant::now();
+        for _ in 0..50 {
+            e.frame(&mut w, &x, &mut out);
+        }
+        best = best.min(t.elapsed().as_secs_f64() / 50.0);
     }
-    println!(
-        "frame: {:.2} us",
-        t.elapsed().as_secs_f64() / n as f64 * 1e6
-    );
+    println!("frame (best of 400 x 50): {:.3} us", best * 1e6);
     let k = ResampleKernel::new(32000, 16000, 6, 0.99).unwrap();
     let sig: Vec<f32> = (0..64000)
         .map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5)
@@ -53,17 +53,5 @@ fn main() {
     println!(
         "resample 64000: {:.1} us",
         t.elapsed().as_secs_f64() / 200.0 * 1e6
-    );
-    let v: Vec<f64> = (0..128).map(|i| 1e-3 * (i + 1) as f64).collect();
-    let t = Instant::now();
-    let mut acc = 0.0;
-    for _ in 0..n {
-        for x in &v {
-            acc += std::hint::black_box(*x).log10();
-        }
-    }
-    println!(
-        "128 log10: {:.2} us ({acc})",
-        t.elapsed().as_secs_f64() / n as f64 * 1e6
     );
 }
