@@ -5,11 +5,11 @@ the training tests can make episodes in milliseconds.
 
 The scene, seen by a fixed camera: a red marker sits left or right of the start position
 (only the image tells which), and the tool descends onto a surface whose height is hidden (the
-camera sees neither the height nor, by default, the tool). The expert descends until it touches the surface, then slides toward
-the marker while turning. Touching starts an impact transient followed by friction noise on the 4
-contact microphones, so only the audio tells when to stop descending and start sliding, and only
-the image tells in which direction. A vision-only policy cannot know the phase; an audio-only
-policy cannot know the side.
+camera sees neither the height nor, by default, the tool). The expert descends until it
+touches the surface, then slides toward the marker while turning. Touching starts an impact
+transient followed by friction noise on the 4 contact microphones, so only the audio tells when
+to stop descending and start sliding, and only the image tells in which direction. A
+vision-only policy cannot know the phase; an audio-only policy cannot know the side.
 """
 
 from __future__ import annotations

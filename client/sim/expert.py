@@ -89,52 +89,82 @@ SLOW_MPS = 0.015  # final approach speed, over the whole range the surface may b
 SLOW_ZONE_M = 0.012  # the slow approach starts this far above the highest possible surface
 
 
+@dataclass(frozen=True)
+class Style:
+    """Per-episode variation of the demonstrator (people never repeat a motion exactly):
+    speeds scaled, the press depth and the slide length shifted a little."""
+
+    speed: float = 1.0
+    press_m: float = 0.0
+    reach_m: float = 0.0
+
+    @classmethod
+    def sample(cls, rng: np.random.Generator) -> Style:
+        return cls(
+            speed=float(rng.uniform(0.85, 1.15)),
+            press_m=float(rng.uniform(-0.0005, 0.0005)),
+            reach_m=float(rng.uniform(-0.003, 0.003)),
+        )
+
+
 def spatula_waypoints(
-    task: SpatulaTask, start: np.ndarray, height_error_m: float = 0.0
+    task: SpatulaTask,
+    start: np.ndarray,
+    height_error_m: float = 0.0,
+    style: Style = Style(),
 ) -> list[Waypoint]:
     hd = task.hidden
     fz = hd["floor_z"] + height_error_m
     x0, y0, _ = start[:3, 3]
-    x_end = task.center[0] + hd["pancake_dx"] + 0.022  # past the centre, short of the stop
-    z = fz - PRESS_M
+    # Past the pancake's centre, short of the stop.
+    x_end = task.center[0] + hd["pancake_dx"] + 0.022 + style.reach_m
+    z = fz - PRESS_M - style.press_m
+    k = style.speed
     return [
         # Fast to just above the highest possible floor, then slowly until the (known) floor:
         # the slow speed does not depend on the hidden height, so a policy can imitate it and
         # stop on the sound of contact.
-        Waypoint((x0, y0, task.floor_range[1] + SLOW_ZONE_M), speed_mps=0.08),
-        Waypoint((x0, y0, z), speed_mps=SLOW_MPS, dwell_s=0.2),
-        Waypoint((x_end, y0, z), speed_mps=0.04),
-        Waypoint((x_end, y0, fz + 0.02), pitch=-0.03, speed_mps=0.03),
-        Waypoint((x_end - 0.01, y0, fz + 0.07), pitch=-0.03, speed_mps=0.04, dwell_s=0.6),
+        Waypoint((x0, y0, task.floor_range[1] + SLOW_ZONE_M), speed_mps=0.08 * k),
+        Waypoint((x0, y0, z), speed_mps=SLOW_MPS * k, dwell_s=0.2),
+        Waypoint((x_end, y0, z), speed_mps=0.04 * k),
+        Waypoint((x_end, y0, fz + 0.02), pitch=-0.03, speed_mps=0.03 * k),
+        Waypoint((x_end - 0.01, y0, fz + 0.07), pitch=-0.03, speed_mps=0.04 * k, dwell_s=0.6),
     ]
 
 
 def spoon_waypoints(
-    task: SpoonTask, start: np.ndarray, height_error_m: float = 0.0
+    task: SpoonTask,
+    start: np.ndarray,
+    height_error_m: float = 0.0,
+    style: Style = Style(),
 ) -> list[Waypoint]:
     hd = task.hidden
     bz = hd["bottom_z"] + height_error_m
     x0, y0, _ = start[:3, 3]
-    z = bz - SPOON_PRESS_M
+    z = bz - SPOON_PRESS_M - style.press_m
+    k = style.speed
+    x1 = x0 + 0.04 + style.reach_m
     return [
-        Waypoint((x0, y0, task.rim_z - task.depth_range[0] + SLOW_ZONE_M), speed_mps=0.08),
-        Waypoint((x0, y0, z), speed_mps=SLOW_MPS, dwell_s=0.2),
+        Waypoint((x0, y0, task.rim_z - task.depth_range[0] + SLOW_ZONE_M), speed_mps=0.08 * k),
+        Waypoint((x0, y0, z), speed_mps=SLOW_MPS * k, dwell_s=0.2),
         # The scoop: tilt about the tip while it stays on the bottom, then drag along it.
-        Waypoint((x0 + 0.005, y0, z), pitch=-0.45, speed_mps=0.01, pitch_speed_rps=0.35),
-        Waypoint((x0 + 0.04, y0, z), pitch=-0.45, speed_mps=0.025),
-        Waypoint((x0 + 0.04, y0, task.rim_z + 0.05), pitch=-0.45, speed_mps=0.05, dwell_s=0.6),
+        Waypoint((x0 + 0.005, y0, z), pitch=-0.45, speed_mps=0.01 * k, pitch_speed_rps=0.35 * k),
+        Waypoint((x1, y0, z), pitch=-0.45, speed_mps=0.025 * k),
+        Waypoint((x1, y0, task.rim_z + 0.05), pitch=-0.45, speed_mps=0.05 * k, dwell_s=0.6),
     ]
 
 
-def make_expert(task: Task, height_error_m: float = 0.0) -> WaypointExpert:
+def make_expert(task: Task, height_error_m: float = 0.0, *, vary: bool = True) -> WaypointExpert:
     """The expert for the task's current episode (call after `task.reset`).
     `height_error_m` misjudges the hidden surface height by that much (positive: thinks it is
     higher), which is what a policy that cannot sense contact does; tests use it to check that
-    the tasks really need the hidden geometry."""
+    the tasks really need the hidden geometry. `vary` draws the episode's `Style` from its seed
+    (speeds ±15 %, press ±0.5 mm, reach ±3 mm); False gives the nominal motion."""
     start = task.arm.state().ee_pose
     dt = 1.0 / task.arm.control_rate_hz
+    style = Style.sample(np.random.default_rng([task.seed, 4])) if vary else Style()
     if isinstance(task, SpatulaTask):
-        return WaypointExpert(spatula_waypoints(task, start, height_error_m), start, dt)
+        return WaypointExpert(spatula_waypoints(task, start, height_error_m, style), start, dt)
     if isinstance(task, SpoonTask):
-        return WaypointExpert(spoon_waypoints(task, start, height_error_m), start, dt)
+        return WaypointExpert(spoon_waypoints(task, start, height_error_m, style), start, dt)
     raise TypeError(f"no expert for task {type(task).__name__}")

@@ -4,8 +4,10 @@
 (b) a streaming tick with the frame-embedding cache vs an uncached full forward (both from JPEG
     frames and raw capture audio, as the server receives them);
 (c) WebSocket sessions against a real server process, each streaming 4 x 32 kHz audio and 30 Hz
-    JPEG frames in real time and asking for a chunk every h = 2 control steps: latency from the
-    ``act`` sent to the chunk received, p50/p99, as a fraction of the 66.7 ms budget.
+    JPEG frames in real time and getting a chunk every h = 2 control steps (``--mode request``:
+    the client sends ``act``; ``--mode tick``: the server ticks): latency from the message that
+    completes the observation to the chunk received, p50/p99, as a fraction of the 66.7 ms
+    budget.
 
 The model is ``ModelConfig.paper()`` with random weights (speed does not depend on the values),
 exported once to a cache folder. Not a test: the numbers depend on the machine and its load.
@@ -184,7 +186,15 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-async def _session(url: str, reader: Any, duration_s: float, lat: list[float], info: dict) -> None:
+async def _session(
+    url: str, reader: Any, duration_s: float, lat: list[float], info: dict, mode: str
+) -> None:
+    """One robot: frames and audio at 30 Hz in real time; a chunk every 2 control steps, either
+    asked for (``mode="request"``: an ``act`` after every second step) or the server's own ticks
+    (``mode="tick"``, h = 2). Latency: the message that completed the observation (the ``act``,
+    or the audio block whose end crossed the tick time) sent -> the chunk received."""
+    import bisect
+
     import websockets
 
     from ht_service import wire
@@ -197,21 +207,31 @@ async def _session(url: str, reader: Any, duration_s: float, lat: list[float], i
         await ws.send(
             wire.pack(
                 {"type": "hello", "protocol": 1, "audio_channels": int(audio.shape[1]),
-                 "audio_rate_hz": rate, "audio_dtype": str(audio.dtype), "camera_rate_hz": 30.0}
+                 "audio_rate_hz": rate, "audio_dtype": str(audio.dtype), "camera_rate_hz": 30.0,
+                 "mode": mode, "h": 2}
             )
         )  # fmt: skip
         welcome = wire.unpack(await ws.recv())
         assert welcome["type"] == "welcome", welcome
         pending: dict[int, float] = {}
+        block_ends: list[float] = []  # tick mode: capture time at the end of each block sent
+        block_sent: list[float] = []
 
         async def reader_task() -> None:
             while True:
                 msg = wire.unpack(await ws.recv())
                 if msg["type"] == "chunk":
-                    t0 = pending.pop(msg["request_id"], None)
+                    if mode == "tick":
+                        k = bisect.bisect_left(block_ends, msg["observation_time"] - 1e-9)
+                        t0 = block_sent[k] if k < len(block_sent) else None
+                    else:
+                        t0 = pending.pop(msg["request_id"], None)
                     if t0 is not None:
                         lat.append((time.perf_counter() - t0) * 1e3)
                         info.setdefault("timings", []).append(msg["timings"])
+                        info["skipped_ticks"] = info.get("skipped_ticks", 0) + int(
+                            msg.get("skipped_ticks") or 0
+                        )
                 elif msg["type"] == "error":
                     info["errors"] = info.get("errors", 0) + 1
                     key = f"error_{msg.get('code')}"
@@ -222,13 +242,20 @@ async def _session(url: str, reader: Any, duration_s: float, lat: list[float], i
         start = time.perf_counter()
         step = 0
         sample = 0
-        frame_i = 0
         try:
             while time.perf_counter() - start < duration_s:
                 due = start + step / 30.0
                 await asyncio.sleep(max(0.0, due - time.perf_counter()))
                 t_cap = step / 30.0
+                await ws.send(
+                    wire.pack(
+                        {"type": "frame", "capture_time": t_cap,
+                         "jpeg": reader.jpeg(step % reader.n_frames)}
+                    )
+                )  # fmt: skip
                 row = sample % max(1, n_rows - block)
+                block_ends.append(t_cap + block / rate)
+                block_sent.append(time.perf_counter())
                 await ws.send(
                     wire.pack(
                         {"type": "audio", "first_sample_index": sample, "capture_time": t_cap,
@@ -236,19 +263,14 @@ async def _session(url: str, reader: Any, duration_s: float, lat: list[float], i
                     )
                 )  # fmt: skip
                 sample += block
-                await ws.send(
-                    wire.pack(
-                        {"type": "frame", "capture_time": t_cap,
-                         "jpeg": reader.jpeg(frame_i % reader.n_frames)}
-                    )
-                )  # fmt: skip
-                frame_i += 1
-                if step % 2 == 1 and step > 2:
-                    rid = step
-                    pending[rid] = time.perf_counter()
+                if mode == "request" and step % 2 == 1 and step > 2:
+                    pending[step] = time.perf_counter()
                     await ws.send(
-                        wire.pack({"type": "act", "request_id": rid, "observation_time": t_cap})
-                    )
+                        wire.pack(
+                            {"type": "act", "request_id": step,
+                             "observation_time": t_cap + block / rate}
+                        )
+                    )  # fmt: skip
                 step += 1
             await asyncio.sleep(0.5)
         finally:
@@ -256,10 +278,17 @@ async def _session(url: str, reader: Any, duration_s: float, lat: list[float], i
             with contextlib.suppress(BaseException):
                 await rt
         info["unanswered"] = info.get("unanswered", 0) + len(pending)
+        info["steps"] = info.get("steps", 0) + step
 
 
 def bench_sessions(
-    bundle: Path, episode: Path, counts: list[int], duration_s: float, threads: int, workers: int
+    bundle: Path,
+    episode: Path,
+    counts: list[int],
+    duration_s: float,
+    threads: int,
+    workers: int,
+    mode: str = "request",
 ) -> dict[str, Any]:
     from ht_service.episodes import EpisodeReader
 
@@ -303,7 +332,7 @@ def bench_sessions(
 
             async def run(n: int = n, lat: list[float] = lat, info: dict = info) -> None:
                 await asyncio.gather(
-                    *(_session(url, reader, duration_s, lat, info) for _ in range(n))
+                    *(_session(url, reader, duration_s, lat, info, mode) for _ in range(n))
                 )
 
             asyncio.run(run())
@@ -318,6 +347,8 @@ def bench_sessions(
                 "errors": info.get("errors", 0),
                 "error_codes": {k[6:]: v for k, v in info.items() if k.startswith("error_")},
                 "unanswered": info.get("unanswered", 0),
+                "skipped_ticks": info.get("skipped_ticks", 0),
+                "chunks_expected": info.get("steps", 0) // 2,
                 "server_timings_median_ms": {
                     k: round(float(np.median([t.get(k, 0.0) for t in info["timings"]])), 2)
                     for k in (info["timings"][0] if info.get("timings") else {})
@@ -327,6 +358,7 @@ def bench_sessions(
         return {
             "budget_ms": BUDGET_MS,
             "server": {"ort_threads": threads, "infer_workers": workers},
+            "mode": mode,
             "duration_s": duration_s,
             "results": results,
         }
@@ -347,10 +379,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sessions", default="1,4,8")
     parser.add_argument("--workers", type=int, default=2, help="server inference workers")
     parser.add_argument(
+        "--mode", choices=("request", "tick"), default="request",
+        help="(c): the client asks for each chunk, or the server ticks every h = 2 steps",
+    )  # fmt: skip
+    parser.add_argument(
         "--server-threads", type=int, default=None,
         help="server ONNX Runtime threads (default: CPUs / workers)",
     )  # fmt: skip
     parser.add_argument("--cache", default=None, help="folder for the exported paper bundle")
+    parser.add_argument("--parts", default="abc", help="which parts to run (default abc)")
     args = parser.parse_args(argv)
 
     from ht_service.synthetic import write_synthetic_dataset
@@ -369,18 +406,22 @@ def main(argv: list[str] | None = None) -> int:
         "load_average_1min_at_start": os.getloadavg()[0],
         "bundle_seconds": time.perf_counter() - t0,
     }
-    out["a_ort_vs_torch"] = bench_ort_vs_torch(net, bundle, args.threads, args.reps)
-    out["b_cached_tick"] = bench_cached_tick(bundle, episodes[0], args.threads, args.reps)
-    counts = [int(x) for x in args.sessions.split(",") if x]
-    server_threads = args.server_threads or max(1, (os.cpu_count() or 1) // args.workers)
-    out["c_ws_sessions"] = bench_sessions(
-        bundle, episodes[0], counts, args.duration, server_threads, args.workers
-    )
+    if "a" in args.parts:
+        out["a_ort_vs_torch"] = bench_ort_vs_torch(net, bundle, args.threads, args.reps)
+    if "b" in args.parts:
+        out["b_cached_tick"] = bench_cached_tick(bundle, episodes[0], args.threads, args.reps)
+    if "c" in args.parts:
+        counts = [int(x) for x in args.sessions.split(",") if x]
+        server_threads = args.server_threads or max(1, (os.cpu_count() or 1) // args.workers)
+        out["c_ws_sessions"] = bench_sessions(
+            bundle, episodes[0], counts, args.duration, server_threads, args.workers, args.mode
+        )
     if args.json:
         print(json.dumps(out, indent=2))
     else:
-        a, b, c = out["a_ort_vs_torch"], out["b_cached_tick"], out["c_ws_sessions"]
         print(f"model: paper, {out['model']['parameters'] / 1e6:.1f} M parameters")
+    a, b, c = out.get("a_ort_vs_torch"), out.get("b_cached_tick"), out.get("c_ws_sessions")
+    if not args.json and a:
         print(
             f"(a) full forward, {a['threads']} threads, median (min): torch eager "
             f"{a['torch_eager']['median_ms']:.1f} ({a['torch_eager']['min_ms']:.1f}) ms, "
@@ -388,17 +429,21 @@ def main(argv: list[str] | None = None) -> int:
             f"({a['onnxruntime']['min_ms']:.1f}) ms -> {a['speedup_median']:.2f}x "
             f"({a['speedup_min']:.2f}x); max abs diff {a['max_abs_diff']:.1e}"
         )
+    if not args.json and b:
         print(
             f"(b) uncached forward {b['uncached_forward']['median_ms']:.1f} "
             f"({b['uncached_forward']['min_ms']:.1f}) ms, cached tick "
             f"{b['cached_tick']['median_ms']:.1f} ({b['cached_tick']['min_ms']:.1f}) ms -> "
             f"{b['ratio_median']:.2f}x ({b['ratio_min']:.2f}x) cheaper"
         )
+    if not args.json and c:
+        print(f"(c) mode {c['mode']}, server {c['server']}, {c['duration_s']} s per count")
         for r in c["results"].values():
             print(
                 f"(c) {r['sessions']} session(s) at 30 Hz, h=2: p50 {r['p50_ms']:.1f} ms "
                 f"({r['p50_fraction_of_budget']:.2f} of 66.7 ms), p99 {r['p99_ms']:.1f} ms "
-                f"({r['p99_fraction_of_budget']:.2f}); {r['chunks']} chunks, "
+                f"({r['p99_fraction_of_budget']:.2f}); {r['chunks']}/{r['chunks_expected']} "
+                f"chunks, {r['skipped_ticks']} skipped ticks, "
                 f"errors {r['error_codes'] or 0}, {r['unanswered']} unanswered, "
                 f"load {r['load_average_1min']:.1f}"
             )

@@ -42,16 +42,47 @@ fn main() {
         best = best.min(t.elapsed().as_secs_f64() / 50.0);
     }
     println!("frame (best of 400 x 50): {:.3} us", best * 1e6);
+    {
+        use realfft::RealFftPlanner;
+        let fft = RealFftPlanner::<f64>::new().plan_fft_forward(1024);
+        let (mut a, mut b, mut s) = (
+            fft.make_input_vec(),
+            fft.make_output_vec(),
+            fft.make_scratch_vec(),
+        );
+        let mut best = f64::INFINITY;
+        for _ in 0..400 {
+            let t = Instant::now();
+            for _ in 0..50 {
+                let _ = fft.process_with_scratch(&mut a, &mut b, &mut s);
+            }
+            best = best.min(t.elapsed().as_secs_f64() / 50.0);
+        }
+        println!("realfft f64 1024 (best): {:.3} us", best * 1e6);
+    }
     let k = ResampleKernel::new(32000, 16000, 6, 0.99).unwrap();
     let sig: Vec<f32> = (0..64000)
         .map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5)
         .collect();
-    let t = Instant::now();
-    for _ in 0..200 {
+    let mut best = f64::INFINITY;
+    for _ in 0..100 {
+        let t = Instant::now();
         std::hint::black_box(resample_full(&k, &sig));
+        best = best.min(t.elapsed().as_secs_f64());
     }
-    println!(
-        "resample 64000: {:.1} us",
-        t.elapsed().as_secs_f64() / 200.0 * 1e6
-    );
+    println!("resample 64000 -> 32000 (best): {:.1} us", best * 1e6);
+    let data: Vec<i16> = (0..65792 * 4)
+        .map(|i| ((i * 7919) % 20000) as i16 - 10000)
+        .collect();
+    let used = [0usize, 1, 2, 3];
+    let mut out = Vec::new();
+    let mut best = f64::INFINITY;
+    for _ in 0..100 {
+        out.clear();
+        let t = Instant::now();
+        ht_dsp::decode::downmix(Samples::I16(&data), 4, &used, Decoding::default(), &mut out)
+            .unwrap();
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    println!("downmix 65792 x 4 (best): {:.1} us", best * 1e6);
 }

@@ -176,7 +176,10 @@ impl ResampleKernel {
         const CHUNK: i64 = 2048;
         let (orig, new, taps) = (self.orig, self.new, self.taps);
         let q_max = (taps - 1) / orig;
-        let mut comps: Vec<Vec<f32>> = vec![Vec::new(); orig];
+        // Polyphase components side by side in one buffer (stride `clen`), and each phase's
+        // taps as (offset into that buffer, coefficient).
+        let mut comps: Vec<f32> = Vec::new();
+        let mut offs: Vec<(usize, f32)> = Vec::with_capacity(taps);
         let mut acc: Vec<f32> = Vec::new();
         let mut k = k0;
         while k < k1 {
@@ -186,10 +189,10 @@ impl ResampleKernel {
             // Split the input into its polyphase components (zeros past the end of `x`, which
             // only the unused tail of the last block reads).
             let full = (x.len().saturating_sub(base) / orig).min(clen);
-            for (r, comp) in comps.iter_mut().enumerate() {
-                comp.clear();
-                comp.extend(x[base..base + full * orig].chunks_exact(orig).map(|c| c[r]));
-                comp.extend(
+            comps.clear();
+            for r in 0..orig {
+                comps.extend(x[base..base + full * orig].chunks_exact(orig).map(|c| c[r]));
+                comps.extend(
                     (full..clen).map(|i| x.get(base + i * orig + r).copied().unwrap_or(0.0)),
                 );
             }
@@ -200,12 +203,17 @@ impl ResampleKernel {
                 acc.resize(ng, 0.0);
                 // Taps in (component, offset) order: a fixed order, the same for every
                 // chunking. Blocks of 16 outputs stay in registers across all taps.
-                let plan = &self.plan[p * taps..(p + 1) * taps];
+                offs.clear();
+                offs.extend(
+                    self.plan[p * taps..(p + 1) * taps]
+                        .iter()
+                        .map(|&(r, q, h)| (r * clen + q, h)),
+                );
                 let mut i0 = 0;
                 while i0 + 16 <= ng {
                     let mut a = [0.0f32; 16];
-                    for &(r, q, hj) in plan {
-                        let c: &[f32] = &comps[r][q + i0..q + i0 + 16];
+                    for &(o, hj) in &offs {
+                        let c = &comps[o + i0..o + i0 + 16];
                         for l in 0..16 {
                             a[l] += hj * c[l];
                         }
@@ -215,8 +223,8 @@ impl ResampleKernel {
                 }
                 for (i, slot) in acc.iter_mut().enumerate().skip(i0) {
                     let mut a = 0.0f32;
-                    for &(r, q, hj) in plan {
-                        a += hj * comps[r][q + i];
+                    for &(o, hj) in &offs {
+                        a += hj * comps[o + i];
                     }
                     *slot = a;
                 }

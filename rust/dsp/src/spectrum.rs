@@ -2,8 +2,8 @@
 
 use std::sync::Arc;
 
-use rustfft::num_complex::Complex;
-use rustfft::{Fft, FftPlanner};
+use realfft::num_complex::Complex;
+use realfft::{RealFftPlanner, RealToComplex};
 
 use crate::error::{DspError, Result};
 
@@ -377,10 +377,7 @@ impl SparseBank {
 pub struct Engine {
     pub cfg: SpecConfig,
     window: Vec<f64>,
-    /// Complex FFT of n_fft / 2 points; a real frame is packed as (even, odd) pairs.
-    fft: Arc<dyn Fft<f64>>,
-    /// exp(-2 pi i k / n_fft) for k in 0..n_fft/2, for the real-FFT split.
-    twiddles: Vec<Complex<f64>>,
+    fft: Arc<dyn RealToComplex<f64>>,
     pub bank: SparseBank,
     db_offset: f64,
     norm_mean: Vec<f32>,
@@ -389,7 +386,8 @@ pub struct Engine {
 
 /// Per-thread scratch space for one frame.
 pub struct Worker {
-    buf: Vec<Complex<f64>>,
+    buf: Vec<f64>,
+    spec: Vec<Complex<f64>>,
     scratch: Vec<Complex<f64>>,
     power: Vec<f32>,
     bands: Vec<f32>,
@@ -411,14 +409,7 @@ impl Engine {
             let phase = 2.0 * std::f64::consts::PI * i as f64 / cfg.win_length as f64;
             window[left + i] = 0.5 - 0.5 * phase.cos();
         }
-        let half = cfg.n_fft / 2;
-        let fft = FftPlanner::<f64>::new().plan_fft_forward(half);
-        let twiddles = (0..half)
-            .map(|k| {
-                let th = -2.0 * std::f64::consts::PI * k as f64 / cfg.n_fft as f64;
-                Complex::new(th.cos(), th.sin())
-            })
-            .collect();
+        let fft = RealFftPlanner::<f64>::new().plan_fft_forward(cfg.n_fft);
         let bank = SparseBank::build(&cfg);
         let db_offset = match cfg.compression {
             Compression::Db {
@@ -434,7 +425,6 @@ impl Engine {
             cfg,
             window,
             fft,
-            twiddles,
             bank,
             db_offset,
             norm_mean,
@@ -448,8 +438,9 @@ impl Engine {
 
     pub fn worker(&self) -> Worker {
         Worker {
-            buf: vec![Complex::new(0.0, 0.0); self.cfg.n_fft / 2],
-            scratch: vec![Complex::new(0.0, 0.0); self.fft.get_inplace_scratch_len()],
+            buf: self.fft.make_input_vec(),
+            spec: self.fft.make_output_vec(),
+            scratch: self.fft.make_scratch_vec(),
             power: vec![0.0; self.cfg.n_fft / 2 + 1],
             bands: vec![0.0; self.n_bins()],
             padded: Vec::new(),
@@ -475,33 +466,19 @@ impl Engine {
 
     #[inline(always)]
     fn frame_impl(&self, w: &mut Worker, input: &[f32], out: &mut [f32]) {
-        // Real FFT of n_fft points as a complex FFT of n_fft / 2 points on (even, odd) pairs,
-        // then the split into the n_fft / 2 + 1 bins, fused with |X|^2.
-        let m = self.cfg.n_fft / 2;
-        for ((b, x), win) in w
-            .buf
-            .iter_mut()
-            .zip(input.chunks_exact(2))
-            .zip(self.window.chunks_exact(2))
-        {
-            *b = Complex::new(x[0] as f64 * win[0], x[1] as f64 * win[1]);
+        for ((b, x), win) in w.buf.iter_mut().zip(input).zip(&self.window) {
+            *b = *x as f64 * win;
         }
-        self.fft.process_with_scratch(&mut w.buf, &mut w.scratch);
-        let z = &w.buf;
-        let z0 = z[0];
-        w.power[0] = ((z0.re + z0.im) * (z0.re + z0.im)) as f32;
-        w.power[m] = ((z0.re - z0.im) * (z0.re - z0.im)) as f32;
-        for k in 1..m {
-            let a = z[k];
-            let b = z[m - k];
-            let e_re = 0.5 * (a.re + b.re);
-            let e_im = 0.5 * (a.im - b.im);
-            let o_re = 0.5 * (a.im + b.im);
-            let o_im = -0.5 * (a.re - b.re);
-            let t = self.twiddles[k];
-            let x_re = e_re + (t.re * o_re - t.im * o_im);
-            let x_im = e_im + (t.re * o_im + t.im * o_re);
-            w.power[k] = (x_re * x_re + x_im * x_im) as f32;
+        if self
+            .fft
+            .process_with_scratch(&mut w.buf, &mut w.spec, &mut w.scratch)
+            .is_err()
+        {
+            out.fill(f32::NAN);
+            return;
+        }
+        for (p, c) in w.power.iter_mut().zip(&w.spec) {
+            *p = (c.re * c.re + c.im * c.im) as f32;
         }
         self.bank.apply(&w.power, &mut w.bands);
         match self.cfg.compression {

@@ -1,0 +1,143 @@
+"""Presets: how big a run of the evidence pipeline is. Every count of the run is a field here.
+
+- ``smoke``: the whole pipeline end to end in minutes (tiny model, a handful of demonstrations,
+  one epoch, one seed, a few short rollouts, small renders). Its numbers are not evidence: it
+  checks that every stage runs and that the report is produced.
+- ``compact``: the documented CPU run (docs/evidence.md gives its measured/extrapolated time):
+  the paper's demonstration counts, 3 seeds, >= 20 rollouts per task, setting and variant,
+  the tiny model at 96 x 128 renders.
+- ``paper``: the paper-size network and recipe (100 epochs, patience 15, batch 64, BYOL-A 100
+  epochs at batch 1024), 480 x 640 renders, 60 rollouts per cell: for a GPU machine.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["BASE_VARIANTS", "PRESETS", "PRETRAINED_VARIANTS", "Preset", "get_preset"]
+
+# Always trained; `avid` and `frozen_audio` need the AVID audio weights (ht policy
+# convert-weights), which no machine here can download.
+BASE_VARIANTS = ("vision_only", "scratch", "byola", "mlp_fusion")
+PRETRAINED_VARIANTS = ("avid", "frozen_audio")
+
+# The paper's demonstration counts: flipping 40, scooping 60, zipping 50. The simulated tasks
+# are patterned on the first two (docs/sim.md); a third simulated task would take 50.
+PAPER_DEMOS = {"spatula": 40, "spoon": 60}
+
+
+@dataclass(frozen=True)
+class Preset:
+    """One size of the evidence run (see the module docstring)."""
+
+    name: str
+    demos: dict[str, int] = field(default_factory=lambda: dict(PAPER_DEMOS))  # task -> 100 %
+    render: tuple[int, int] = (96, 128)  # camera height x width for demos and rollouts
+    model_config: str = "tiny"  # `ht train --config`
+    epochs: int | None = None  # None: the config's default
+    batch_size: int | None = None
+    lr: float | None = None
+    patience: int | None = None
+    byola_epochs: int | None = None
+    byola_batch_size: int | None = None
+    seeds: tuple[int, ...] = (0, 1, 2)
+    settings: tuple[str, ...] = ("train", "test")
+    rollouts_per_seed: int = 7  # per task, setting, variant and training seed
+    duration_s: float | None = None  # None: the task's own time limit
+    # ablations, on the reference variant (avid when its weights are given, else scratch)
+    data_pcts: tuple[int, ...] = (50, 100, 150)
+    h_values: tuple[int, ...] = (1, 2, 4)
+    latencies_ms: tuple[int, ...] = (0, 100, 200)  # added serving latency (simulated time)
+    ablation_tasks: tuple[str, ...] | None = None  # None: every task
+    ablation_seeds: tuple[int, ...] = (0,)
+    ablation_settings: tuple[str, ...] = ("train",)
+    ablation_rollouts_per_seed: int = 20
+    # t-SNE: expert episodes per visual setting and every n-th step
+    tsne_episodes_per_setting: int = 4
+    tsne_stride: int = 3
+    threads: int = 2  # torch / ONNX Runtime threads per process
+    main_h: int = 2
+    eval_seed_base: int = 10_000  # rollout seeds never overlap demonstration seeds (0 ...)
+
+    def __post_init__(self) -> None:
+        if not self.demos or any(int(n) < 2 for n in self.demos.values()):
+            raise ValueError(f"Preset.demos needs >= 2 demonstrations per task, got {self.demos}")
+        if 100 not in self.data_pcts:
+            raise ValueError(f"Preset.data_pcts must include 100, got {self.data_pcts}")
+        if self.main_h not in self.h_values:
+            raise ValueError(f"Preset.h_values must include main_h {self.main_h}")
+        if 0 not in self.latencies_ms:
+            raise ValueError(f"Preset.latencies_ms must include 0, got {self.latencies_ms}")
+        if self.rollouts_per_seed < 1 or self.ablation_rollouts_per_seed < 1:
+            raise ValueError("rollouts per seed must be >= 1")
+        if not set(self.ablation_seeds) <= set(self.seeds):
+            raise ValueError(f"ablation_seeds {self.ablation_seeds} not in seeds {self.seeds}")
+
+    def n_demos(self, task: str, pct: int = 100) -> int:
+        """Demonstrations for `task` at `pct` % of the 100 % count (at least 2)."""
+        return max(2, round(self.demos[task] * pct / 100))
+
+    def max_demos(self, task: str) -> int:
+        return max(self.n_demos(task, p) for p in self.data_pcts)
+
+    def eval_seed(self, model_seed: int, k: int) -> int:
+        """The rollout seed (hidden geometry) of rollout k for training seed `model_seed`: the
+        same set for every variant, so variants are compared on the same episodes."""
+        return self.eval_seed_base + 1000 * int(model_seed) + int(k)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+    def replace(self, **changes: Any) -> Preset:
+        return dataclasses.replace(self, **changes)
+
+
+PRESETS: dict[str, Preset] = {
+    "smoke": Preset(
+        name="smoke",
+        demos={"spatula": 3, "spoon": 3},
+        render=(48, 64),
+        epochs=1,
+        batch_size=32,
+        byola_epochs=1,
+        seeds=(0,),
+        rollouts_per_seed=1,
+        duration_s=2.0,
+        ablation_tasks=("spatula",),
+        ablation_rollouts_per_seed=1,
+        tsne_episodes_per_setting=1,
+        tsne_stride=6,
+        latencies_ms=(0, 100),
+    ),
+    "compact": Preset(
+        name="compact",
+        epochs=4,
+        batch_size=32,
+        patience=4,
+        byola_epochs=2,
+        rollouts_per_seed=7,
+        ablation_rollouts_per_seed=20,
+    ),
+    "paper": Preset(
+        name="paper",
+        render=(480, 640),
+        model_config="paper",
+        seeds=(0, 1, 2),
+        rollouts_per_seed=20,
+        ablation_seeds=(0, 1, 2),
+        ablation_settings=("train", "test"),
+        ablation_rollouts_per_seed=20,
+        tsne_episodes_per_setting=8,
+        tsne_stride=2,
+        threads=4,
+    ),
+}
+
+
+def get_preset(name: str) -> Preset:
+    if name not in PRESETS:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {name!r}")
+    return PRESETS[name]
