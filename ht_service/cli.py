@@ -14,6 +14,7 @@ COMMAND_MODULES = (
     "ht_service.policy.cli",
     "ht_service.bundle_cli",
     "client.sim.cli",
+    "ht_service.evidence.cli",
 )
 
 

@@ -9,7 +9,8 @@ Layout (schema version 1)::
     /audio/samples         (n, channels) capture dtype; row i has sample counter first + i
     /audio/block_first_sample   (k,) int64  sample counter of each recorded block's first sample
     /audio/block_capture_time_s (k,) float64 capture time of that sample (source clock)
-    /audio/gaps            (g, 2) int64 (row index, length) of gap-filled runs (dropped input)
+    /audio/gaps            (g, 2) int64 (row index, length) of gap-filled runs (dropped input),
+                           filled with the value that decodes to 0.0 (see gap_fill_value)
     /frames/jpeg           (m,) variable-length uint8: one JPEG per camera frame
     /frames/capture_time_s (m,) float64
     /steps/time_s          (T,) float64 control-step times
@@ -42,12 +43,15 @@ from ht_service.imaging import decode_jpeg
 
 __all__ = [
     "AUDIO_DTYPES",
+    "DEFAULT_ADC_BIAS",
+    "DEFAULT_ADC_SCALE",
     "EPISODE_SCHEMA_VERSION",
     "EPISODE_SUFFIX",
     "EpisodeError",
     "EpisodeReader",
     "EpisodeSummary",
     "EpisodeWriter",
+    "gap_fill_value",
     "list_episodes",
     "validate_folder",
 ]
@@ -58,6 +62,27 @@ EPISODE_SUFFIX = ".h5"
 PARTIAL_SUFFIX = ".partial"
 AUDIO_DTYPES = ("int16", "uint16", "int32", "float32")
 _VLEN_U8 = h5py.vlen_dtype(np.dtype("uint8"))
+#: The frontend's default uint16 ADC calibration (``ht_service.frontend.FrontendConfig.adc_bias``
+#: / ``adc_scale``); an episode's ``metadata["adc_bias"]`` overrides it. A test holds them equal.
+DEFAULT_ADC_BIAS = 2061.0
+DEFAULT_ADC_SCALE = 2400.0
+
+
+def gap_fill_value(audio_dtype: str, adc_bias: float = DEFAULT_ADC_BIAS) -> int | float:
+    """The capture value that the frontend decodes to 0.0: what a dropped-input gap holds.
+
+    The streaming frontend zero-fills counter jumps in the decoded domain, so training audio must
+    hold decoded zeros there too, or the model trains on one signal and serves on another.
+    0 for int16 / int32 / float32; the ADC bias for uint16 (``(u - bias) / scale == 0``).
+    """
+    if audio_dtype not in AUDIO_DTYPES:
+        raise ValueError(f"audio_dtype must be one of {AUDIO_DTYPES}, got {audio_dtype!r}")
+    if audio_dtype != "uint16":
+        return 0
+    bias = _check_finite("adc_bias", adc_bias)
+    if not 0 <= bias <= 65535:
+        raise ValueError(f"adc_bias must be within the uint16 range 0..65535, got {adc_bias!r}")
+    return round(bias)
 
 
 class EpisodeError(ValueError):
@@ -130,6 +155,10 @@ class EpisodeWriter:
         self._last_step_time = -math.inf
         self._closed = False
         self._gap_samples = 0
+        bias = (metadata or {}).get("adc_bias", DEFAULT_ADC_BIAS)
+        if isinstance(bias, bool) or not isinstance(bias, (int, float)):
+            raise ValueError(f"metadata['adc_bias'] must be a number, got {bias!r}")
+        self._gap_fill = np.array(gap_fill_value(audio_dtype, bias), dtype=self._dtype)
 
         f = h5py.File(self.partial_path, "w")
         self._f = f
@@ -204,8 +233,9 @@ class EpisodeWriter:
         """Append one block of interleaved capture samples (frames, channels).
 
         Blocks must arrive in sample-counter order. A jump forward in the counter (dropped input)
-        is filled by holding the last sample value (no click, the ADC bias is kept) and recorded in
-        ``/audio/gaps``; a block that overlaps earlier samples is rejected.
+        is filled with the value that decodes to 0.0 (:func:`gap_fill_value`: 0, or the ADC bias
+        for uint16), which is what the streaming frontend puts in a gap at serving time, and is
+        recorded in ``/audio/gaps``; a block that overlaps earlier samples is rejected.
         """
         f = self._require_open()
         arr = np.asarray(samples)
@@ -230,8 +260,7 @@ class EpisodeWriter:
                 )
             gap = first - self._next_sample
             if gap > 0:
-                last = au["samples"][self._n_audio - 1]
-                fill = np.broadcast_to(last, (gap, self._channels))
+                fill = np.broadcast_to(self._gap_fill, (gap, self._channels))
                 self._append(au["samples"], np.ascontiguousarray(fill))
                 self._append(au["gaps"], np.array([[self._n_audio, gap]], dtype=np.int64))
                 self._n_audio += gap
@@ -474,6 +503,54 @@ class EpisodeReader:
         if self._audio is None:
             self._audio = np.asarray(self._audio_ds[...])
         return self._audio
+
+    def audio_gap_filled(self, fill_value: float) -> np.ndarray:
+        """``audio`` with every recorded gap (``/audio/gaps``) set to ``fill_value``.
+
+        Files written before gaps were filled with decoded zeros hold the last sample there; pass
+        :func:`gap_fill_value` for the frontend config in use so the features of a gap are the
+        streaming frontend's (zeros). The stored data is not changed; without gaps this is
+        ``audio`` itself.
+        """
+        audio = self.audio
+        if self.audio_gaps.size == 0:
+            return audio
+        dt = audio.dtype
+        if dt.kind in "iu":
+            info = np.iinfo(dt)
+            if float(fill_value) != round(float(fill_value)) or not (
+                info.min <= fill_value <= info.max
+            ):
+                raise ValueError(
+                    f"fill_value {fill_value!r} is not representable in the audio dtype {dt}"
+                )
+        out = audio.copy()
+        for row, length in self.audio_gaps:
+            out[int(row) : int(row) + int(length)] = fill_value
+        return out
+
+    def audio_for_frontend(self, config: Any = None) -> np.ndarray:
+        """The audio the frontend should compute features from: gaps hold decoded zeros.
+
+        ``config`` is anything with ``adc_bias`` / ``adc_scale`` (an
+        ``ht_service.frontend.FrontendConfig``; None: the defaults). This is what training,
+        scoring and export feed to ``spectrogram_batch``, so a gap reads exactly as the streaming
+        frontend's zero fill at serving time, whatever the file holds in it (files recorded
+        before gaps were zero-filled hold the last sample there). A uint16 bias that is not a
+        whole number cannot be stored in uint16; the audio is then decoded to float32 with the
+        frontend's own float32 formula ``(u - bias) * (1 / scale)`` and the gaps set to 0.0.
+        """
+        dtype = self.meta["audio_dtype"]
+        if self.audio_gaps.size == 0:
+            return self.audio
+        bias = float(getattr(config, "adc_bias", DEFAULT_ADC_BIAS))
+        if dtype == "uint16" and bias != round(bias):
+            scale = np.float32(getattr(config, "adc_scale", DEFAULT_ADC_SCALE))
+            out = (self.audio.astype(np.float32) - np.float32(bias)) * (np.float32(1.0) / scale)
+            for row, length in self.audio_gaps:
+                out[int(row) : int(row) + int(length)] = 0.0
+            return out
+        return self.audio_gap_filled(gap_fill_value(dtype, bias))
 
     @property
     def first_sample_counter(self) -> int:

@@ -28,7 +28,7 @@ import math
 import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache, lru_cache
 from importlib import resources
 from typing import Any, NamedTuple
 
@@ -123,7 +123,16 @@ class FrontendConfig:
     # -- presets ---------------------------------------------------------------------------
     @classmethod
     def preset(cls, name: str = "paper16k") -> FrontendConfig:
-        """A named, documented config: 'paper16k' (default), 'avid24k' or 'byola16k'."""
+        """A named, documented config: 'paper16k' (default), 'avid24k' or 'byola16k'.
+
+        Presets are immutable and cached, so repeated calls share the compiled native part.
+        """
+        if cls is FrontendConfig and isinstance(name, str) and name in PRESETS:
+            return _cached_preset(name)
+        return cls._build_preset(name)
+
+    @classmethod
+    def _build_preset(cls, name: str) -> FrontendConfig:
         if name == "paper16k":
             return cls()
         if name == "avid24k":
@@ -252,6 +261,11 @@ class FrontendConfig:
     @classmethod
     def from_json(cls, text: str) -> FrontendConfig:
         return cls.from_dict(json.loads(text))
+
+
+@cache
+def _cached_preset(name: str) -> FrontendConfig:
+    return FrontendConfig._build_preset(name)
 
 
 _INT_FIELDS = (

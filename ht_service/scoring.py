@@ -161,7 +161,11 @@ def _score_reader(
     if policy.uses_audio:
         if reader.n_audio_samples == 0:
             raise ValueError("episode has no audio but the bundle needs it")
-        audio = reader.audio
+        # the audio training computed features from (gaps read as the streaming zero fill)
+        fc = policy.frontend_config
+        audio = (
+            reader.audio_for_frontend(fc) if hasattr(reader, "audio_for_frontend") else reader.audio
+        )
     emb_cache: dict[int, np.ndarray] = {}
     actions = np.asarray(reader.actions, dtype=np.float64)
     horizon = policy.horizon

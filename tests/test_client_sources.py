@@ -127,3 +127,41 @@ def test_combined_sensors(tmp_path) -> None:
     assert packet.audio and packet.frames
     assert both.audio_rate_hz == RATE and both.camera_rate_hz == 30.0
     both.close()
+
+
+def test_episode_replay_sends_recorded_gaps_as_counter_jumps(tmp_path) -> None:
+    """Rows the recorder filled for dropped input are not replayed as samples: the counter jumps
+    over them as it did live, so the server's frontend sees (and reports) the same gap."""
+    rng = np.random.default_rng(1)
+    blocks = []
+    with EpisodeWriter(
+        tmp_path / "g.h5", task="t", setting="s", audio_rate_hz=RATE, audio_channels=4,
+        audio_dtype="int16",
+    ) as w:  # fmt: skip
+        idx = 100
+        for k in range(12):
+            if k in (4, 9):
+                idx += 500 + 50 * k  # dropped input
+            b = rng.integers(-3000, 3000, size=(800, 4)).astype(np.int16)
+            w.add_audio(b, idx, 1.0 + (idx - 100) / RATE)
+            blocks.append((idx, b))
+            idx += 800
+        w.add_frame(encode_jpeg(np.zeros((8, 8, 3), np.uint8)), 1.0)
+        w.add_step(1.0, np.eye(4), np.zeros(6))
+    clock = ManualClock(50.0)
+    replay = EpisodeReplay(tmp_path / "g.h5", clock)
+    got = []
+    while not replay.finished:
+        clock.advance(0.013)  # poll boundaries fall inside and across the gaps
+        got += replay.poll().audio
+    replay.close()
+    # every sample sent is a recorded one, at its recorded counter, none of the fill
+    sent = {}
+    for blk in got:
+        for i, row in enumerate(blk.samples):
+            sent[blk.first_sample_index + i] = row
+        assert blk.capture_time_s == pytest.approx(50.0 + (blk.first_sample_index - 100) / RATE)
+    recorded = {i0 + i: row for i0, b in blocks for i, row in enumerate(b)}
+    assert sorted(sent) == sorted(recorded)
+    for k, row in recorded.items():
+        np.testing.assert_array_equal(sent[k], row)

@@ -16,10 +16,12 @@ import pytest
 
 from ht_service import geometry
 from ht_service.episodes import (
+    DEFAULT_ADC_BIAS,
     EPISODE_SCHEMA_VERSION,
     EpisodeError,
     EpisodeReader,
     EpisodeWriter,
+    gap_fill_value,
     validate_folder,
 )
 from ht_service.imaging import ImageSpec, decode_jpeg, encode_jpeg, preprocess
@@ -123,16 +125,67 @@ def test_writer_errors_and_abort(tmp_path: Path) -> None:
 
 
 def test_audio_gap_is_filled_and_recorded(tmp_path: Path) -> None:
+    # A gap holds the value that decodes to 0.0 (the streaming frontend's zero fill), not the
+    # last sample: the last sample here is 3000, far from the episode's ADC bias of 2000.
     kw = dict(task="t", setting="s", audio_rate_hz=1000, audio_channels=1, audio_dtype="uint16")
-    with EpisodeWriter(tmp_path / "g.h5", **kw) as w:
-        w.add_audio(np.full((10, 1), 2061, np.uint16), 0, 0.0)
-        w.add_audio(np.full((10, 1), 3000, np.uint16), 15, 0.015)
+    with EpisodeWriter(tmp_path / "g.h5", metadata={"adc_bias": 2000}, **kw) as w:
+        w.add_audio(np.full((10, 1), 3000, np.uint16), 0, 0.0)
+        w.add_audio(np.full((10, 1), 3100, np.uint16), 15, 0.015)
         w.add_step(0.0, np.eye(4))
     with EpisodeReader(tmp_path / "g.h5") as r:
         assert r.audio.shape == (25, 1)
-        np.testing.assert_array_equal(r.audio[10:15, 0], 2061)  # held, not zero
+        np.testing.assert_array_equal(r.audio[10:15, 0], 2000)  # decoded zero, not held 3000
+        np.testing.assert_array_equal(r.audio[:10, 0], 3000)  # recorded samples untouched
+        np.testing.assert_array_equal(r.audio[15:, 0], 3100)
         np.testing.assert_array_equal(r.audio_gaps, [[10, 5]])
         assert r.meta["gap_samples"] == 5 and r.sample_at_time(0.015) == 15
+    kw16 = dict(kw, audio_dtype="int16", audio_channels=2)
+    with EpisodeWriter(tmp_path / "i.h5", **kw16) as w:
+        w.add_audio(np.full((4, 2), 700, np.int16), 100, 0.0)
+        w.add_audio(np.full((4, 2), -5, np.int16), 107, 0.007)
+        w.add_step(0.0, np.eye(4))
+    with EpisodeReader(tmp_path / "i.h5") as r:
+        np.testing.assert_array_equal(r.audio[4:7], 0)
+        np.testing.assert_array_equal(r.audio_gaps, [[4, 3]])
+
+
+def test_gap_fill_value_and_old_files_with_held_gaps(tmp_path: Path) -> None:
+    assert gap_fill_value("int16") == 0 and gap_fill_value("float32") == 0
+    assert gap_fill_value("uint16") == round(DEFAULT_ADC_BIAS)
+    assert gap_fill_value("uint16", 2047.6) == 2048
+    with pytest.raises(ValueError, match="adc_bias.*70000"):
+        gap_fill_value("uint16", 70000)
+    with pytest.raises(ValueError, match="audio_dtype.*'int8'"):
+        gap_fill_value("int8")
+    kw = dict(task="t", setting="s", audio_rate_hz=1000, audio_channels=1, audio_dtype="uint16")
+    with pytest.raises(ValueError, match="adc_bias.*'high'"):
+        EpisodeWriter(tmp_path / "bad.h5", metadata={"adc_bias": "high"}, **kw)
+    path = tmp_path / "old.h5"
+    with EpisodeWriter(path, **kw) as w:
+        w.add_audio(np.full((10, 1), 3000, np.uint16), 0, 0.0)
+        w.add_audio(np.full((10, 1), 3100, np.uint16), 15, 0.015)
+        w.add_step(0.0, np.eye(4))
+    import h5py
+
+    with h5py.File(path, "r+") as f:  # what the schema-1 writer used to store: the held sample
+        f["audio/samples"][10:15] = 3000
+    with EpisodeReader(path) as r:
+        np.testing.assert_array_equal(r.audio[10:15, 0], 3000)  # the file is read as stored
+
+        class Cfg:
+            adc_bias, adc_scale = 2061.0, 2400.0
+
+        fixed = r.audio_for_frontend(Cfg())
+        np.testing.assert_array_equal(fixed[10:15, 0], 2061)
+        np.testing.assert_array_equal(fixed[:10, 0], 3000)
+        assert fixed.dtype == np.uint16 and r.audio[12, 0] == 3000  # a copy
+        Cfg.adc_bias = 2061.5  # not representable in uint16: decoded float32, gaps exactly 0
+        f32 = r.audio_for_frontend(Cfg())
+        assert f32.dtype == np.float32
+        np.testing.assert_array_equal(f32[10:15, 0], 0.0)
+        assert f32[0, 0] == np.float32((3000 - 2061.5) * np.float32(1 / np.float32(2400)))
+        with pytest.raises(ValueError, match="fill_value 1.5"):
+            r.audio_gap_filled(1.5)
 
 
 _KILLED_WRITER = textwrap.dedent(

@@ -347,6 +347,17 @@ def test_non_loopback_bind_without_token_is_refused(bundle):
     ServiceState(Settings(bundle=bundle[3], host="0.0.0.0", token=TOKEN)).check_bind()
     ServiceState(Settings(bundle=bundle[3], host="0.0.0.0", allow_remote=True)).check_bind()
     ServiceState(Settings(bundle=bundle[3], host="127.0.0.1")).check_bind()
+    # second line of defence: a request that arrived over a non-loopback connection is refused
+    remote = {"server": ("10.0.0.5", 8000), "client": ("10.0.0.7", 40000)}
+    local = {"server": ("127.0.0.1", 8000), "client": ("127.0.0.1", 40000)}
+    open_state = ServiceState(Settings(bundle=bundle[3]))
+    assert open_state._remote_without_token(remote) is True
+    assert open_state._remote_without_token(local) is False
+    assert (
+        ServiceState(Settings(bundle=bundle[3], token=TOKEN))._remote_without_token(remote) is False
+    )
+    allow = ServiceState(Settings(bundle=bundle[3], allow_remote=True))
+    assert allow._remote_without_token(remote) is False
     # and the app refuses to start under uvicorn with such a bind, or with a bad HT_BUNDLE
     app = create_app(Settings(bundle=bundle[3], host="0.0.0.0"))
     with pytest.raises(RuntimeError), serve_in_thread(app, timeout_s=10):

@@ -218,3 +218,77 @@ def test_cli_train_and_tsne(episodes: Path, tmp_path: Path) -> None:
     b = tsne_figure(run, episodes, tmp_path / "b.png", step_stride=2)
     assert a["points"] == 80 and a["settings"] == ["train_a", "train_b"]
     np.testing.assert_allclose(a["embedding"], b["embedding"])  # deterministic
+
+
+def _gap_episode(path: Path, metadata: dict, control_rate_hz: float = 30.0) -> list[tuple]:
+    """A uint16 episode whose device counter jumps twice (dropped input); returns the blocks."""
+    from ht_service.episodes import EpisodeWriter
+    from ht_service.imaging import encode_jpeg
+
+    rng = np.random.default_rng(3)
+    rate, first, t0 = 32000, 5000, 10.0
+    blocks = []
+    with EpisodeWriter(path, task="t", setting="s", audio_rate_hz=rate, audio_channels=4,
+                       audio_dtype="uint16", control_rate_hz=control_rate_hz,
+                       metadata=metadata) as w:  # fmt: skip
+        idx = first
+        for k in range(80):  # 80 x 1067 samples, about 2.7 s
+            if k in (40, 55):
+                idx += 3000 if k == 40 else 700  # dropped input
+            x = rng.normal(0, 0.05, size=(1067, 4)) + (0.3 if k % 7 == 0 else 0.0)
+            block = np.clip(np.round(2061 + 2400 * x), 0, 65535).astype(np.uint16)
+            t = t0 + (idx - first) / rate
+            w.add_audio(block, idx, t)
+            blocks.append((block, idx, t))
+            idx += 1067
+        for i in range(80):
+            w.add_frame(encode_jpeg(np.full((24, 32, 3), 3 * i, np.uint8)), t0 + i / 30)
+            w.add_step(t0 + i / 30, np.eye(4))
+    return blocks
+
+
+@pytest.mark.parametrize("old_file", [False, True])
+def test_training_audio_equals_streaming_with_gaps(tmp_path: Path, old_file: bool) -> None:
+    """Training features of windows over dropped input equal the streaming server's: the gap is
+    decoded zeros in both. ``old_file``: the gap holds the last sample (what the recorder used to
+    write); the dataset still reads it as the streaming frontend's zeros."""
+    path = tmp_path / "gap.h5"
+    blocks = _gap_episode(path, {"adc_bias": 2061, "adc_scale": 2400})
+    if old_file:
+        import h5py
+
+        with h5py.File(path, "r+") as f:
+            for row, length in f["audio/gaps"][...]:
+                f["audio/samples"][row : row + length] = f["audio/samples"][row - 1]
+    cfg = ModelConfig.tiny()
+    fcfg = make_frontend_config(cfg, {"adc_bias": 2061, "adc_scale": 2400})
+    e = load_episode_data(path, cfg, fcfg)
+    with EpisodeReader(path) as r:
+        assert r.audio_gaps.shape == (2, 2)
+        first = r.first_sample_counter
+    # steps whose windows hold the first gap (rows 42680..45680) and end on real samples after it
+    gap_end = 40 * 1067 + 3000
+    steps = [t for t in range(e.n_steps) if gap_end + 500 < e.audio_end[t] < gap_end + 30000]
+    assert len(steps) >= 5
+    for t in steps[:: max(1, len(steps) // 4)]:
+        end = first + int(e.audio_end[t])  # device counter, exclusive
+        st = frontend.StreamingFrontend(fcfg.without_normalization(), 4, 32000, dtype="uint16")
+        for block, idx, tt in blocks:
+            n = min(block.shape[0], end - idx)
+            if n <= 0:
+                break
+            st.push(block[:n], first_sample_index=idx, capture_time=tt)
+        w = st.window()
+        assert w.end_sample == end and w.gap_samples > 0 and w.real_fraction < 1.0
+        np.testing.assert_allclose(e.raw_spec[t], w.spectrogram, rtol=1e-5, atol=1e-4)
+
+
+def test_episodes_must_share_the_runs_adc_calibration_and_control_rate(tmp_path: Path) -> None:
+    cfg = ModelConfig.tiny()
+    _gap_episode(tmp_path / "a.h5", {"adc_bias": 2100, "adc_scale": 2400})
+    fcfg = make_frontend_config(cfg, {"adc_bias": 2061, "adc_scale": 2400})
+    with pytest.raises(ValueError, match=r"a\.h5: metadata adc_bias=2100 differs .*=2061"):
+        load_episode_data(tmp_path / "a.h5", cfg, fcfg)
+    _gap_episode(tmp_path / "b.h5", {}, control_rate_hz=20.0)
+    with pytest.raises(ValueError, match=r"b\.h5: control_rate_hz 20.0 differs .* 30.0"):
+        load_episode_data(tmp_path / "b.h5", cfg, fcfg)

@@ -3,8 +3,10 @@
 The episode's capture times are shifted so that its first sample lands at the clock's time
 when the replay starts; then each `poll()` returns the audio and frames whose (shifted) capture
 time has passed. Sample indices are the recorded device counter, so the server sees exactly the
-recorded stream, gaps included. Used to check a served policy against a recorded demonstration
-and to test the streaming path without devices.
+recorded stream, gaps included: the rows the recorder filled for dropped input (`/audio/gaps`)
+are not sent, the counter jumps over them as it did live, and the server's frontend fills and
+reports the gap itself. Used to check a served policy against a recorded demonstration and to
+test the streaming path without devices.
 """
 
 from __future__ import annotations
@@ -37,6 +39,10 @@ class EpisodeReplay(SensorSource):
         self.offset_s = start - self.episode_t0_s  # clock time = episode time + offset
         self._audio_pos = 0
         self._frame_pos = 0
+        # (start, end) rows the recorder filled for dropped input: never sent as samples
+        self._gaps = [
+            (int(r), int(r) + int(n)) for r, n in np.asarray(self.reader.audio_gaps) if n > 0
+        ]
 
     def to_clock(self, episode_time_s: float) -> float:
         return float(episode_time_s) + self.offset_s
@@ -55,14 +61,14 @@ class EpisodeReplay(SensorSource):
         if self._audio_pos < n:
             end = int(np.clip(self.reader.sample_at_time(t_episode), self._audio_pos, n))
             if end > self._audio_pos:
-                samples = np.asarray(self.reader.audio[self._audio_pos : end])
-                packet.audio.append(
-                    AudioBlock(
-                        samples=samples,
-                        first_sample_index=self.reader.first_sample_counter + self._audio_pos,
-                        capture_time_s=self.to_clock(self.reader.time_of_sample(self._audio_pos)),
+                for a, b in self._real_runs(self._audio_pos, end):
+                    packet.audio.append(
+                        AudioBlock(
+                            samples=np.asarray(self.reader.audio[a:b]),
+                            first_sample_index=self.reader.first_sample_counter + a,
+                            capture_time_s=self.to_clock(self.reader.time_of_sample(a)),
+                        )
                     )
-                )
                 self._audio_pos = end
         times = self.reader.frame_times_s
         while self._frame_pos < self.reader.n_frames and times[self._frame_pos] <= t_episode + 1e-9:
@@ -70,6 +76,20 @@ class EpisodeReplay(SensorSource):
             packet.frames.append(CameraFrame(self.reader.jpeg(i), self.to_clock(times[i]), i))
             self._frame_pos += 1
         return packet
+
+    def _real_runs(self, start: int, end: int) -> list[tuple[int, int]]:
+        """The runs of rows in [start, end) that hold recorded samples (gap fill left out)."""
+        runs = []
+        pos = start
+        for g0, g1 in self._gaps:
+            if g1 <= pos or g0 >= end:
+                continue
+            if g0 > pos:
+                runs.append((pos, g0))
+            pos = max(pos, g1)
+        if pos < end:
+            runs.append((pos, end))
+        return runs
 
     def close(self) -> None:
         self.reader.close()

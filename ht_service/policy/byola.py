@@ -120,7 +120,12 @@ def byol_loss(p: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
 def _windows(episodes: Any, cfg: ByolConfig, frontend: ModuleType | None) -> np.ndarray:
     """(N, 1, F, T) un-normalised log-mel windows, one per control step."""
     from ht_service.episodes import EpisodeReader
-    from ht_service.policy.dataset import frame_indices_for_steps, load_folder, load_frontend
+    from ht_service.policy.dataset import (
+        audio_window_ends,
+        frame_indices_for_steps,
+        load_folder,
+        load_frontend,
+    )
 
     fe = frontend or load_frontend()
     fcfg = fe.FrontendConfig.preset(cfg.frontend_preset)
@@ -145,11 +150,9 @@ def _windows(episodes: Any, cfg: ByolConfig, frontend: ModuleType | None) -> np.
                     adc_scale=float(md.get("adc_scale", fcfg.adc_scale)),
                 )
             cur, _ = frame_indices_for_steps(r.frame_times_s, r.step_times_s, [0], 30.0)
-            lat = r.meta["mic_latency_s"]
-            ends = [r.sample_at_time(r.frame_times_s[c] + lat) for c in cur]
-            ends = np.clip(np.array(ends, dtype=np.int64), 0, r.n_audio_samples)
-            ends = ends[:: max(1, int(cfg.window_stride))]
-            spec = fe.spectrogram_batch(r.audio, r.meta["audio_rate_hz"], fc, ends)
+            ends = audio_window_ends(r, cur)[:: max(1, int(cfg.window_stride))]
+            audio = r.audio_for_frontend(fc)  # gaps as the streaming frontend fills them
+            spec = fe.spectrogram_batch(audio, r.meta["audio_rate_hz"], fc, ends)
             out.append(np.asarray(spec, dtype=np.float32).transpose(0, 1, 3, 2))
     return np.concatenate(out, axis=0)
 

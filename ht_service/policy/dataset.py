@@ -7,7 +7,9 @@ For control step t of an episode:
   ``frame_rate_hz``: t-45, t-30, t-15, t at 30 Hz), the first frame standing in before the start;
 * the audio window ends at that frame's capture time plus the episode's ``mic_latency_s``, mapped
   to a capture-rate sample by the fitted audio clock, and is computed by the shared frontend
-  (``ht_service.frontend.spectrogram_batch``: the exact function serving uses);
+  (``ht_service.frontend.spectrogram_batch``: the exact function serving uses) from
+  ``EpisodeReader.audio_for_frontend``: recorded gaps hold decoded zeros, as the streaming
+  frontend fills them;
 * the targets are the next H actions (t .. t+H-1), normalised, with a mask past the episode end.
 
 Spectrograms are computed once per episode (one batch call) and kept in memory; decoded, resized
@@ -36,6 +38,8 @@ from ht_service.policy.normalization import Normalization
 __all__ = [
     "EpisodeData",
     "StepDataset",
+    "audio_window_ends",
+    "check_adc_calibration",
     "compute_normalization",
     "frame_indices_for_steps",
     "load_episode_data",
@@ -84,20 +88,33 @@ def frame_indices_for_steps(
     """(T,) frame of each step and (T, len(offsets)) frame indices for the offsets.
 
     Offsets are converted to times and matched to the nearest captured frame, so a camera with
-    dropped frames or another rate still gets frames from the right moments.
+    dropped frames or another rate still gets frames from the right moments. This *is*
+    :func:`ht_service.runtime.frame_indices`, the function scoring and the streaming server use,
+    so training and serving cannot drift apart.
     """
-    ft = np.asarray(frame_times, dtype=np.float64)
-    if ft.size == 0:
+    from ht_service.runtime import frame_indices
+
+    if np.asarray(frame_times).size == 0:
         raise ValueError("episode has no camera frames")
-    st = np.asarray(step_times, dtype=np.float64)
-    cur = np.searchsorted(ft, st + 1e-9, side="right") - 1
-    cur = np.clip(cur, 0, ft.size - 1)
-    targets = ft[cur][:, None] + np.asarray(offsets, dtype=np.float64)[None, :] / rate_hz
-    hi = np.clip(np.searchsorted(ft, targets), 0, ft.size - 1)
-    lo = np.clip(hi - 1, 0, ft.size - 1)
-    nearest = np.where(np.abs(ft[lo] - targets) <= np.abs(ft[hi] - targets), lo, hi)
-    nearest = np.minimum(nearest, cur[:, None])  # never a frame after the current one
-    return cur, nearest.astype(np.int64)
+    return frame_indices(frame_times, step_times, offsets, rate_hz)
+
+
+def check_adc_calibration(path: str | Path, meta: dict[str, Any], frontend_config: Any) -> None:
+    """Refuse an episode whose uint16 ADC calibration differs from the frontend config's.
+
+    One frontend config travels in the bundle, so all episodes of a run must decode alike; a
+    second rig's episodes decoded with the first rig's bias would train on offset audio.
+    """
+    if frontend_config is None or meta.get("audio_dtype") != "uint16":
+        return
+    md = meta.get("metadata") or {}
+    for key in ("adc_bias", "adc_scale"):
+        if key in md and float(md[key]) != float(getattr(frontend_config, key)):
+            raise ValueError(
+                f"{path}: metadata {key}={md[key]!r} differs from the run's frontend "
+                f"{key}={getattr(frontend_config, key)!r} (taken from the first episode); "
+                "train each rig's calibration separately or re-record with one"
+            )
 
 
 def make_frontend_config(
@@ -125,6 +142,19 @@ def _unnormalized(fc: Any) -> Any:
     return fc.with_normalization(np.zeros(n), np.ones(n))
 
 
+def audio_window_ends(reader: EpisodeReader, cur: np.ndarray) -> np.ndarray:
+    """(T,) exclusive end rows of the audio windows for current frames ``cur``.
+
+    The window for the frame captured at t ends at ``sample_at_time(t + mic_latency_s)``: an
+    event the camera sees at t is in the audio timestamps at t + latency (docs/episodes.md).
+    Clipped to the recording.
+    """
+    lat = float(reader.meta["mic_latency_s"])
+    t = reader.frame_times_s[np.asarray(cur, dtype=np.int64)]
+    ends = np.array([reader.sample_at_time(float(x) + lat) for x in t], dtype=np.int64)
+    return np.clip(ends, 0, reader.n_audio_samples)
+
+
 def load_episode_data(
     path: str | Path,
     cfg: ModelConfig,
@@ -135,21 +165,30 @@ def load_episode_data(
     with EpisodeReader(path) as r:
         if r.n_steps == 0:
             raise ValueError(f"{path}: episode has no control steps")
+        rate = float(r.meta["control_rate_hz"])
+        if abs(rate - cfg.control_rate_hz) > 1e-6 * cfg.control_rate_hz:
+            # actions are per-step deltas: at another rate the robot would move at another speed
+            raise ValueError(
+                f"{path}: control_rate_hz {rate} differs from the model's control_rate_hz "
+                f"{cfg.control_rate_hz} (the bundle's, which the executor runs at)"
+            )
         cur, idx = frame_indices_for_steps(
             r.frame_times_s, r.step_times_s, cfg.frame_offsets, cfg.frame_rate_hz
         )
-        lat = r.meta["mic_latency_s"]
-        ends = np.array([r.sample_at_time(r.frame_times_s[c] + lat) for c in cur], dtype=np.int64)
-        ends = np.clip(ends, 0, r.n_audio_samples)
+        ends = audio_window_ends(r, cur)
         jpegs = [r.jpeg(i) for i in range(r.n_frames)]
         raw = None
         if cfg.has_audio:
             if frontend_config is None:
                 raise ValueError("an audio variant needs a frontend config")
+            check_adc_calibration(path, r.meta, frontend_config)
             fe = frontend or load_frontend()
             raw = np.asarray(
                 fe.spectrogram_batch(
-                    r.audio, r.meta["audio_rate_hz"], _unnormalized(frontend_config), ends
+                    r.audio_for_frontend(frontend_config),
+                    r.meta["audio_rate_hz"],
+                    _unnormalized(frontend_config),
+                    ends,
                 ),
                 dtype=np.float32,
             )
@@ -253,7 +292,10 @@ def apply_audio_normalization(
                 rows = np.arange(0, e.n_steps, max(1, e.n_steps // 4))[:4]
                 ref = np.asarray(
                     fe.spectrogram_batch(
-                        r.audio, r.meta["audio_rate_hz"], fc_norm, e.audio_end[rows]
+                        r.audio_for_frontend(fc_norm),
+                        r.meta["audio_rate_hz"],
+                        fc_norm,
+                        e.audio_end[rows],
                     )
                 )
             mine = (e.raw_spec[rows] - mean) / std
@@ -265,7 +307,9 @@ def apply_audio_normalization(
         else:
             with EpisodeReader(e.path) as r:
                 e.spec = np.asarray(
-                    fe.spectrogram_batch(r.audio, r.meta["audio_rate_hz"], fc_norm, e.audio_end),
+                    fe.spectrogram_batch(
+                        r.audio_for_frontend(fc_norm), r.meta["audio_rate_hz"], fc_norm, e.audio_end
+                    ),
                     dtype=dtype,
                 )
         e.raw_spec = None

@@ -109,17 +109,17 @@ class StreamSession:
                 "first_sample_index",
                 f"{first_sample_index} goes backwards (expected >= {self.next_sample})",
             )
-        if self.frontend is not None:
-            try:
-                with self._lock:
+        with self._lock:
+            if self.frontend is not None:
+                try:
                     self.frontend.push(
                         samples, first_sample_index=first_sample_index, capture_time=capture_time
                     )
-            except (ValueError, TypeError) as exc:
-                raise InputError("audio", f"refused by the frontend: {exc}") from None
-        self.next_sample = first_sample_index + n
-        self.audio_blocks += 1
-        self.audio_end_time = capture_time + n / self.hello.rate_hz
+                except (ValueError, TypeError) as exc:
+                    raise InputError("audio", f"refused by the frontend: {exc}") from None
+            self.next_sample = first_sample_index + n
+            self.audio_blocks += 1
+            self.audio_end_time = capture_time + n / self.hello.rate_hz
 
     def add_frame(self, raw: Any, capture_time: float) -> FrameEntry:
         if self.last_frame_time is not None and capture_time < self.last_frame_time:
@@ -218,16 +218,20 @@ class StreamSession:
         self.frames_encoded += len(ok)
 
     def encode_pending(self, limit: int | None = None) -> int:
-        """Background job: encode the oldest frames not yet claimed (at most ``limit``).
-        Returns how many it encoded."""
+        """Background job: encode the newest frames not yet claimed (at most ``limit``): the
+        newest is what the next chunk needs first. Returns how many it encoded."""
         with self._lock:
-            todo = [f for f in self.frames if not f.claimed]
+            todo = [f for f in reversed(self.frames) if not f.claimed]
         mine = self._claim(todo[:limit] if limit else todo)
         self._encode(mine)
         return len(mine)
 
     def compute(self, observation_time: float) -> TickResult:
-        """One chunk for ``observation_time``: encode only the frames not yet cached."""
+        """One chunk for ``observation_time``: encode only the frames not yet cached.
+
+        The audio side runs first: a frame that has just arrived is meanwhile being encoded by a
+        background job on another worker, so the two encoders overlap instead of adding up.
+        """
         t_start = time.perf_counter()
         with self._lock:
             frames = list(self.frames)
@@ -238,50 +242,49 @@ class StreamSession:
         )
         chosen = [frames[i] for i in idx]
         unique = list({id(f): f for f in chosen}.values())
+        t0 = time.perf_counter()
+        audio_emb = None
+        end_sample = None
+        real_fraction = 1.0
+        t1 = t2 = t0
+        with self._lock:
+            window = self.frontend.window() if self.frontend is not None else None
+            newest_time, newest_sample = self.audio_end_time, self.next_sample
+        if window is not None:
+            t1 = time.perf_counter()
+            spec = np.asarray(window.spectrogram, dtype=np.float32)
+            audio_emb = self.policy.embed_audio(spec[None])
+            t2 = time.perf_counter()
+            end_sample = int(window.end_sample)
+            real_fraction = float(window.real_fraction)
         mine = self._claim(unique)
         mine_ids = {id(f) for f in mine}
         cached = sum(1 for f in chosen if id(f) not in mine_ids)
-        t0 = time.perf_counter()
         self._encode(mine)
         for f in unique:
             f.done.wait()
-        t1 = time.perf_counter()
+        t3 = time.perf_counter()
         bad = [f for f in chosen if f.emb is None]
         if bad:
             raise InputError("jpeg", bad[0].error or "frame could not be encoded")
         frame_emb = np.stack([f.emb for f in chosen])[None]  # type: ignore[misc]
-        audio_emb = None
-        end_sample = None
-        real_fraction = 1.0
-        t2 = t3 = t1
-        if self.frontend is not None:
-            with self._lock:
-                window = self.frontend.window()
-            t2 = time.perf_counter()
-            spec = np.asarray(window.spectrogram, dtype=np.float32)
-            audio_emb = self.policy.embed_audio(spec[None])
-            t3 = time.perf_counter()
-            end_sample = int(window.end_sample)
-            real_fraction = float(window.real_fraction)
         actions = self.policy.head(frame_emb, audio_emb)[0]
         t4 = time.perf_counter()
         self.frames_cached += cached
         timings = {
             "decode_ms": 0.0,
-            "vision_ms": (t1 - t0) * 1e3,
-            "frontend_ms": (t2 - t1) * 1e3,
-            "audio_ms": (t3 - t2) * 1e3,
-            "head_ms": (t4 - t3) * 1e3,
             "select_ms": (t0 - t_start) * 1e3,
+            "frontend_ms": (t1 - t0) * 1e3,
+            "audio_ms": (t2 - t1) * 1e3,
+            "vision_ms": (t3 - t2) * 1e3,  # encoding here, or waiting for a background encode
+            "head_ms": (t4 - t3) * 1e3,
             "frames_encoded": float(len(mine)),
             "frames_cached": float(cached),
         }
-        audio_end_time = self.audio_end_time
-        if end_sample is not None and self.next_sample is not None:
+        audio_end_time = newest_time
+        if end_sample is not None and newest_sample is not None and newest_time is not None:
             # the window ends at end_sample; map it to capture time from the newest block
-            audio_end_time = (self.audio_end_time or 0.0) - (
-                self.next_sample - end_sample
-            ) / self.hello.rate_hz
+            audio_end_time = newest_time - (newest_sample - end_sample) / self.hello.rate_hz
         return TickResult(
             actions=actions,
             audio_end_sample=end_sample,

@@ -59,6 +59,21 @@ fn main() {
             best = best.min(t.elapsed().as_secs_f64() / 50.0);
         }
         println!("realfft f64 1024 (best): {:.3} us", best * 1e6);
+        let fft = RealFftPlanner::<f32>::new().plan_fft_forward(1024);
+        let (mut a, mut b, mut s) = (
+            fft.make_input_vec(),
+            fft.make_output_vec(),
+            fft.make_scratch_vec(),
+        );
+        let mut best = f64::INFINITY;
+        for _ in 0..400 {
+            let t = Instant::now();
+            for _ in 0..50 {
+                let _ = fft.process_with_scratch(&mut a, &mut b, &mut s);
+            }
+            best = best.min(t.elapsed().as_secs_f64() / 50.0);
+        }
+        println!("realfft f32 1024 (best): {:.3} us", best * 1e6);
     }
     let k = ResampleKernel::new(32000, 16000, 6, 0.99).unwrap();
     let sig: Vec<f32> = (0..64000)

@@ -135,6 +135,33 @@ fn mean_into<T: Copy>(
     }
 }
 
+/// Mean of 4-channel int16 frames with AVX2: `madd` sums channel pairs exactly in i32, `hadd`
+/// the pairs; the same integers, hence the same floats, as the scalar loop. Returns the number
+/// of frames done (a multiple of 8; the caller does the rest).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn sum4_i16_avx2(d: &[i16], dst: &mut [f32], scale: f32) -> usize {
+    use std::arch::x86_64::*;
+    let frames = dst.len().min(d.len() / 4);
+    let ones = _mm256_set1_epi16(1);
+    let sc = _mm256_set1_ps(scale);
+    let mut i = 0;
+    while i + 8 <= frames {
+        // SAFETY: frames i..i+8 are 32 values of `d` from i*4, and 8 slots of `dst` from i.
+        unsafe {
+            let p = d.as_ptr().add(i * 4) as *const __m256i;
+            let a = _mm256_madd_epi16(_mm256_loadu_si256(p), ones);
+            let b = _mm256_madd_epi16(_mm256_loadu_si256(p.add(1)), ones);
+            // Per 128-bit lane: [f0 f1 f4 f5 | f2 f3 f6 f7]; reorder the 64-bit halves.
+            let h = _mm256_permute4x64_epi64(_mm256_hadd_epi32(a, b), 0xD8);
+            let f = _mm256_mul_ps(_mm256_cvtepi32_ps(h), sc);
+            _mm256_storeu_ps(dst.as_mut_ptr().add(i), f);
+        }
+        i += 8;
+    }
+    i
+}
+
 /// Decodes an interleaved block and appends the mean of the used channels to `out`.
 /// Fails (leaving `out` as it was) on a length that is not a multiple of `channels`, on an empty
 /// block and on NaN or Inf samples.
@@ -198,6 +225,14 @@ fn downmix_impl(
             let dst = &mut out[start..];
             match channels {
                 4 => {
+                    let mut done = 0;
+                    #[cfg(target_arch = "x86_64")]
+                    if std::is_x86_feature_detected!("avx2") {
+                        // SAFETY: AVX2 is available (checked); the function reads and writes
+                        // within `d` and `dst` only.
+                        done = unsafe { sum4_i16_avx2(d, dst, scale) };
+                    }
+                    let (dst, d) = (&mut dst[done..], &d[done * 4..]);
                     for (o, r) in dst.iter_mut().zip(d.chunks_exact(4)) {
                         let s = r[0] as i32 + r[1] as i32 + r[2] as i32 + r[3] as i32;
                         *o = s as f32 * scale;
@@ -261,6 +296,20 @@ mod tests {
         out.clear();
         downmix(Samples::I16(&data), 4, &used, Decoding::default(), &mut out).unwrap();
         assert!((out[0] - 0.0).abs() < 1e-7);
+    }
+
+    #[test]
+    fn four_channel_int16_fast_path_is_exact() {
+        let data: Vec<i16> = (0..4 * 1003)
+            .map(|i| ((i as i64 * 7919 + 13) % 65536 - 32768) as i16)
+            .collect();
+        let used = validate_mask(4, None).unwrap();
+        let mut out = Vec::new();
+        downmix(Samples::I16(&data), 4, &used, Decoding::default(), &mut out).unwrap();
+        for (i, r) in data.chunks_exact(4).enumerate() {
+            let want = r.iter().map(|&v| v as f32 / 32768.0).sum::<f32>() * 0.25;
+            assert_eq!(out[i], want, "frame {i}");
+        }
     }
 
     #[test]

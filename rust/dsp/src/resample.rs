@@ -190,11 +190,24 @@ impl ResampleKernel {
             // only the unused tail of the last block reads).
             let full = (x.len().saturating_sub(base) / orig).min(clen);
             comps.clear();
-            for r in 0..orig {
-                comps.extend(x[base..base + full * orig].chunks_exact(orig).map(|c| c[r]));
-                comps.extend(
-                    (full..clen).map(|i| x.get(base + i * orig + r).copied().unwrap_or(0.0)),
-                );
+            comps.resize(orig * clen, 0.0);
+            let src = &x[base..base + full * orig];
+            match orig {
+                2 => split_phases::<2>(src, &mut comps, clen),
+                3 => split_phases::<3>(src, &mut comps, clen),
+                4 => split_phases::<4>(src, &mut comps, clen),
+                _ => {
+                    for (r, dst) in comps.chunks_exact_mut(clen).enumerate() {
+                        for (d, c) in dst.iter_mut().zip(src.chunks_exact(orig)) {
+                            *d = c[r];
+                        }
+                    }
+                }
+            }
+            for (r, dst) in comps.chunks_exact_mut(clen).enumerate() {
+                for (i, d) in dst.iter_mut().enumerate().skip(full) {
+                    *d = x.get(base + i * orig + r).copied().unwrap_or(0.0);
+                }
             }
             let off = (k - k0) as usize * new;
             let dst = &mut out[off..off + ng * new];
@@ -237,6 +250,16 @@ impl ResampleKernel {
                 }
             }
             k += ng as i64;
+        }
+    }
+}
+
+/// Writes component `r` of `src` (every `O`-th sample from `r`) to `dst[r * clen..]`.
+#[inline(always)]
+fn split_phases<const O: usize>(src: &[f32], dst: &mut [f32], clen: usize) {
+    for (r, part) in dst.chunks_exact_mut(clen).enumerate().take(O) {
+        for (d, c) in part.iter_mut().zip(src.chunks_exact(O)) {
+            *d = c[r];
         }
     }
 }

@@ -1,0 +1,146 @@
+"""`ht evidence run|report|estimate`: the paper's comparison in simulation, from one command.
+
+Heavy imports happen inside the handlers, so `ht --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["register"]
+
+DEFAULT_PUBLISH = "docs/results.md"
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    ev = subparsers.add_parser(
+        "evidence", help="reproduce the paper's comparison in simulation through the service"
+    )
+    sub = ev.add_subparsers(dest="evidence_command", required=True)
+
+    r = sub.add_parser("run", help="demos -> training -> export -> serving -> rollouts -> report")
+    r.add_argument("--preset", choices=("smoke", "compact", "paper"), default="compact")
+    r.add_argument("--out", required=True, help="run folder (resumable: finished items are kept)")
+    r.add_argument(
+        "--encoders",
+        help="converted AVID/R3M weights (ht policy convert-weights); adds the avid and "
+        "frozen_audio variants (paper preset only)",
+    )
+    r.add_argument("--tasks", help="comma-separated subset of the preset's tasks")
+    r.add_argument(
+        "--stages",
+        help="comma-separated subset of demos,byola,train,export,eval,tsne (default: all)",
+    )
+    r.add_argument(
+        "--publish",
+        default=DEFAULT_PUBLISH,
+        help=f"also write the report here, with its files in a folder beside it (default "
+        f"{DEFAULT_PUBLISH}, when that folder exists; 'none' to skip)",
+    )
+    r.add_argument(
+        "--replan", action="store_true", help="accept an OUT folder made with another plan"
+    )
+    r.set_defaults(func=_cmd_run)
+
+    rep = sub.add_parser("report", help="(re)write the report of a run folder")
+    rep.add_argument("out", help="run folder of `ht evidence run`")
+    rep.add_argument("--publish", default="none", help="also write the report here")
+    rep.set_defaults(func=_cmd_report)
+
+    est = sub.add_parser("estimate", help="extrapolate a preset's time from a finished run")
+    est.add_argument("out", help="run folder whose timings to use (e.g. the smoke run)")
+    est.add_argument("--preset", choices=("smoke", "compact", "paper"), default="compact")
+    est.add_argument("--avid", action="store_true", help="count the AVID variants too")
+    est.add_argument("--json", action="store_true")
+    est.set_defaults(func=_cmd_estimate)
+
+
+def _publish(out: Path, target: str) -> Path | None:
+    from ht_service.evidence.report import write_report
+
+    if target.lower() == "none":
+        return None
+    md = Path(target)
+    if not md.parent.is_dir():
+        print(f"[evidence] not publishing: {md.parent} does not exist", file=sys.stderr)
+        return None
+    assets = md.parent / md.stem
+    if assets.is_dir():
+        if not ((assets / "summary.json").exists() or not any(assets.iterdir())):
+            print(f"[evidence] not publishing: {assets} is not a report folder", file=sys.stderr)
+            return None
+        shutil.rmtree(assets)  # a previous report's files: replace them all
+    return write_report(out, report_md=md)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from ht_service.evidence.pipeline import Pipeline
+    from ht_service.evidence.presets import get_preset
+    from ht_service.evidence.report import write_report
+
+    preset = get_preset(args.preset)
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] if args.tasks else None
+    stages = [s.strip() for s in args.stages.split(",") if s.strip()] if args.stages else None
+    try:
+        pipe = Pipeline(preset, args.out, encoders=args.encoders, tasks=tasks)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"ht evidence run: {exc}", file=sys.stderr)
+        return 2
+    plan = pipe.plan()
+    print(
+        f"[evidence] preset {preset.name}: tasks {', '.join(pipe.tasks)}; variants "
+        f"{', '.join(pipe.variants)}; {plan['n_models']} models, {plan['n_rollouts']} rollouts",
+        file=sys.stderr,
+    )
+    t0 = time.monotonic()
+    try:
+        pipe.run(stages=stages, replan=args.replan)
+    except ValueError as exc:
+        print(f"ht evidence run: {exc}", file=sys.stderr)
+        return 2
+    md = write_report(pipe.out)
+    published = _publish(pipe.out, args.publish)
+    print(
+        json.dumps(
+            {
+                "out": str(pipe.out),
+                "report": str(md),
+                "published": str(published) if published else None,
+                "wall_s": round(time.monotonic() - t0, 1),
+            }
+        )
+    )
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from ht_service.evidence.report import write_report
+
+    try:
+        md = write_report(args.out)
+    except FileNotFoundError as exc:
+        print(f"ht evidence report: {exc}", file=sys.stderr)
+        return 2
+    published = _publish(Path(args.out), args.publish)
+    print(json.dumps({"report": str(md), "published": str(published) if published else None}))
+    return 0
+
+
+def _cmd_estimate(args: argparse.Namespace) -> int:
+    from ht_service.evidence.estimate import estimate
+    from ht_service.evidence.presets import get_preset
+
+    est = estimate(args.out, get_preset(args.preset), avid=args.avid)
+    if args.json:
+        print(json.dumps(est, indent=2))
+        return 0
+    print(f"preset {est['target']} from the timings in {est['measured_in']}:")
+    for k, v in est["stages_s"].items():
+        print(f"  {k:>8}: {v / 60:6.1f} min")
+    print(f"  {'total':>8}: {est['total_min']:6.1f} min  ({json.dumps(est['counts'])})")
+    return 0

@@ -1,0 +1,154 @@
+"""How long a preset would take, extrapolated from the stage times measured in a finished run
+(usually the smoke preset on the same machine).
+
+Unit costs come from OUT/timings.jsonl: demonstrations (a fixed start-up cost plus seconds per
+episode, by least squares over the demos items), training (per-epoch seconds per training
+sample from the runs' own metrics, plus a start-up/data-loading cost fitted against the number of
+samples), BYOL-A (seconds per window-epoch), export, server start-up, rollouts (wall seconds per
+simulated second) and t-SNE. The target preset's counts (episodes, samples, epochs, rollouts) are
+then multiplied out. Rollouts are counted at the task's full time limit (an upper bound: a
+successful rollout ends early) and training at the preset's maximum epochs (early stopping can
+only shorten it).
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ht_service.evidence.pipeline import Pipeline, read_jsonl
+from ht_service.evidence.presets import Preset
+
+__all__ = ["TASK_LIMIT_S", "estimate", "unit_costs"]
+
+TASK_LIMIT_S = {"spatula": 14.0, "spoon": 14.0}  # client/sim/tasks.py max_duration_s
+TINY_DEFAULT_EPOCHS, PAPER_DEFAULT_EPOCHS = 10, 100
+VAL_FRACTION = 0.2
+
+
+def _fit(xs: list[float], ys: list[float]) -> tuple[float, float]:
+    """y = a + b x by least squares (b >= 0, a >= 0); a ratio when x does not vary."""
+    x, y = np.asarray(xs, float), np.asarray(ys, float)
+    if len(x) == 0:
+        return 0.0, 0.0
+    if len(set(xs)) < 2:
+        return 0.0, float(y.sum() / max(x.sum(), 1e-9))
+    b, a = np.polyfit(x, y, 1)
+    if b < 0:
+        return float(y.mean()), 0.0
+    if a < 0:
+        return 0.0, float(y.sum() / max(x.sum(), 1e-9))
+    return float(a), float(b)
+
+
+def unit_costs(out: str | Path) -> dict[str, Any]:
+    """Per-unit wall times measured in a run folder."""
+    t = read_jsonl(Path(out) / "timings.jsonl")
+    by: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for row in t:
+        if row.get("ok", True):
+            by[row["stage"]].append(row)
+    demos = [r for r in by["demos"] if r.get("episodes")]
+    d_a, d_b = _fit([r["episodes"] for r in demos], [r["wall_s"] for r in demos])
+    steps = [(r["steps"], r["episodes"]) for r in demos if r.get("steps")]
+    trains = [r for r in by["train"] if r.get("n_train_samples") and r.get("epoch_s")]
+    epoch_work = sum(r["n_train_samples"] * len(r["epoch_s"]) for r in trains)
+    epoch_time = sum(sum(r["epoch_s"]) for r in trains)
+    per_sample_epoch = epoch_time / epoch_work if epoch_work else 0.0
+    o_a, o_b = _fit(
+        [r["n_train_samples"] for r in trains],
+        [r["wall_s"] - sum(r["epoch_s"]) for r in trains],
+    )
+    by_rows = [r for r in by["byola"] if r.get("windows") and r.get("epochs")]
+    b_a, b_b = _fit([r["windows"] * r["epochs"] for r in by_rows], [r["wall_s"] for r in by_rows])
+
+    def mean(stage: str) -> float:
+        rows = by[stage]
+        return float(np.mean([r["wall_s"] for r in rows])) if rows else 0.0
+
+    rollouts = read_jsonl(Path(out) / "rollouts.jsonl")
+    wall = sum(float(r.get("wall_s") or 0) for r in rollouts)
+    sim = sum(float(r.get("sim_time_s") or 0) for r in rollouts)
+    loads = [r["load1"] for r in t if "load1" in r]
+    return {
+        "demo_startup_s": d_a,
+        "demo_s_per_episode": d_b,
+        "steps_per_episode": (sum(s for s, _ in steps) / sum(n for _, n in steps))
+        if steps
+        else 300.0,
+        "train_epoch_s_per_sample": per_sample_epoch,
+        "train_overhead_s": o_a,
+        "train_overhead_s_per_sample": o_b,
+        "byola_startup_s": b_a,
+        "byola_s_per_window_epoch": b_b,
+        "export_s": mean("export"),
+        "serve_start_s": mean("serve_start"),
+        "tsne_s": mean("tsne"),
+        "rollout_s_per_sim_s": wall / sim if sim else 0.0,
+        "rollout_overhead_s": 0.3,
+        "mean_load1": float(np.mean(loads)) if loads else None,
+        "n_timings": len(t),
+    }
+
+
+def estimate(out: str | Path, target: Preset, *, avid: bool = False) -> dict[str, Any]:
+    """Seconds per stage for `target`, from the unit costs measured in run folder `out`."""
+    u = unit_costs(out)
+    pipe = Pipeline.__new__(Pipeline)  # the plan only: no folder, no checks of files
+    pipe.preset, pipe.tasks = target, tuple(target.demos)
+    pipe.has_avid = avid
+    from ht_service.evidence.presets import BASE_VARIANTS, PRETRAINED_VARIANTS
+
+    pipe.variants = BASE_VARIANTS + (PRETRAINED_VARIANTS if avid else ())
+    pipe.reference = "avid" if avid else "scratch"
+    steps = u["steps_per_episode"]
+    n_eps = sum(target.max_demos(t) + target.tsne_episodes_per_setting for t in pipe.tasks)
+    demos_s = 2 * len(pipe.tasks) * u["demo_startup_s"] + n_eps * u["demo_s_per_episode"]
+    default_epochs = TINY_DEFAULT_EPOCHS if target.model_config == "tiny" else PAPER_DEFAULT_EPOCHS
+    epochs = target.epochs or default_epochs
+    train_s = 0.0
+    items = pipe.run_items()
+    for item in items:
+        n_train = (1 - VAL_FRACTION) * target.n_demos(item.task, item.data_pct) * steps
+        train_s += u["train_overhead_s"] + u["train_overhead_s_per_sample"] * n_train
+        train_s += epochs * n_train * u["train_epoch_s_per_sample"]
+    byola_epochs = target.byola_epochs or 2
+    byola_s = 0.0
+    if "byola" in pipe.variants:
+        for task in pipe.tasks:
+            windows = target.n_demos(task) * steps
+            byola_s += u["byola_startup_s"] + u["byola_s_per_window_epoch"] * windows * byola_epochs
+    keys = pipe.eval_keys()
+    bundles = {k.run for k in keys}
+    sim_s = sum(target.duration_s or TASK_LIMIT_S.get(k.task, 14.0) for k in keys)
+    eval_s = len(bundles) * u["serve_start_s"] + sim_s * u["rollout_s_per_sim_s"]
+    eval_s += len(keys) * u["rollout_overhead_s"]
+    export_s = len(items) * u["export_s"]
+    tsne_s = len(pipe.tasks) * u["tsne_s"]
+    stages = {
+        "demos": demos_s,
+        "byola": byola_s,
+        "train": train_s,
+        "export": export_s,
+        "eval": eval_s,
+        "tsne": tsne_s,
+        "report": 10.0,
+    }
+    return {
+        "target": target.name,
+        "measured_in": str(out),
+        "unit_costs": u,
+        "counts": {
+            "demo_episodes": n_eps,
+            "models": len(items),
+            "epochs_max": epochs,
+            "rollouts": len(keys),
+            "simulated_s_max": sim_s,
+        },
+        "stages_s": {k: round(v, 1) for k, v in stages.items()},
+        "total_s": round(sum(stages.values()), 1),
+        "total_min": round(sum(stages.values()) / 60, 1),
+    }
