@@ -1,19 +1,24 @@
 """Quasi open-loop chunk execution, scheduled by timestamps (DESIGN.md §3.4).
 
-A chunk computed from an observation at ``t_obs`` holds H actions; action i is meant for the
-control step at ``t_obs + (i + 1) * dt``. The executor ticks every dt on its clock and:
+A chunk computed from an observation at ``t_obs`` holds H actions; action i is the one for the
+control step at ``t_obs + i * dt``: it is commanded at that tick and its target is reached one
+period later, at ``t_obs + (i + 1) * dt`` (DESIGN.md's "due" time). This is the training
+convention: the target for the observation of step t is actions t .. t+H-1, and a recorded
+demonstration commands action t at step t's time (``ht_service.policy.dataset``; the recorders
+here and in ``client.sim``). The executor ticks every dt on its clock and:
 
 1. takes replies from the policy, accepting only the one for its latest request (a reply for an
    older request is counted as stale and never executed);
-2. when a new chunk is accepted it replaces the current one; its actions whose time has already
+2. when a new chunk is accepted it replaces the current one; its actions whose tick has already
    passed are dropped (counted), so what runs is always what the policy meant for *now*;
-3. runs the action due at this tick through the safety layer, or, when there is none, lets the
+3. runs the action for this tick through the safety layer, or, when there is none, lets the
    safety watchdog hold the arm;
 4. once h fresh actions of the current chunk have run, it requests the next chunk with the
    current time as the observation time, and keeps running the current chunk's later actions
-   until the reply arrives. H must leave h fresh actions after the round trip,
-   H >= h + ceil(latency / dt) (`min_horizon`; warned when not), and bridges the round trip
-   without the arm holding once H >= h + 2 ceil(latency / dt) - 2 (`bridge_horizon`).
+   until the reply arrives. A reply is seen d = max(1, ceil(latency / dt)) ticks after its
+   request, so H must leave h fresh actions after it, H >= h + d (`min_horizon`, DESIGN.md's
+   H >= h + ceil(latency / dt); warned when not), and bridges the round trip without the arm
+   holding once H >= h + 2 d - 1 (`bridge_horizon`).
 
 Time comes only from the `Clock`, so with `ManualClock` the tests are exact, and with the
 simulator's clock a simulated episode behaves like a real one.
@@ -152,19 +157,27 @@ class TickInfo:
     action_index: int | None
 
 
+def _reply_ticks(latency_s: float, dt_s: float) -> int:
+    """Ticks from a request to the tick that sees its reply: the request goes out after the
+    tick's action, so even an instant reply is used from the next tick on."""
+    return max(1, math.ceil(max(latency_s, 0.0) / dt_s - 1e-9))
+
+
 def min_horizon(h: int, latency_s: float, dt_s: float) -> int:
-    """DESIGN.md's rule, H >= h + ceil(latency / dt): enough actions that h fresh ones are
-    left when a chunk arrives. Below it the policy cannot run as configured (warned)."""
-    return int(h + math.ceil(max(latency_s, 0.0) / dt_s - 1e-9))
+    """DESIGN.md's rule, H >= h + ceil(latency / dt) (at least h + 1: a reply is used from the
+    tick after its request): enough actions that h fresh ones are left when a chunk arrives,
+    its actions 0 .. d-1 being for ticks already past. Below it the policy cannot run as
+    configured (warned)."""
+    return int(h + _reply_ticks(latency_s, dt_s))
 
 
 def bridge_horizon(h: int, latency_s: float, dt_s: float) -> int:
     """The H at which the current chunk also bridges the whole round trip to the next one, so
-    the arm never holds between chunks: the next request goes out after the h-th fresh action,
-    d = max(1, ceil(latency / dt)) ticks after the chunk arrived, and its reply comes d ticks
-    later, so the last index used is (d - 1) + h + (d - 1) - 1, i.e. H >= h + 2 d - 2."""
-    d = max(1, math.ceil(max(latency_s, 0.0) / dt_s - 1e-9))
-    return int(h + 2 * d - 2)
+    the arm never holds between chunks: a chunk is used from its index d (d ticks after its
+    observation), the next request goes out after the h-th fresh action (index d + h - 1) and
+    its reply comes d ticks later, so the last index used is d + h - 1 + d - 1, i.e.
+    H >= h + 2 d - 1."""
+    return int(h + 2 * _reply_ticks(latency_s, dt_s) - 1)
 
 
 class Executor:
@@ -302,7 +315,9 @@ class Executor:
     # -- internals --------------------------------------------------------------------------
 
     def _due(self, chunk: ActionChunk, i: int) -> float:
-        return chunk.observation_time_s + (i + 1) * self.dt
+        """The tick action i of ``chunk`` is commanded at: the observation's step + i (its
+        target is reached one period later)."""
+        return chunk.observation_time_s + i * self.dt
 
     def _accept(self, reply: ActionChunk, now: float) -> None:
         out = self._outstanding

@@ -31,9 +31,17 @@ def open_writer(
     metadata: dict | None = None,
 ):
     """An EpisodeWriter for what these sensors capture (crash-safe: `<path>.partial` until
-    finished)."""
+    finished). Sensors that decode ADC codes (uint16, e.g. the simulator's) have their
+    `adc_bias` / `adc_scale` recorded in the metadata: training builds the bundle's frontend
+    from them, and the recorder fills dropped input with the bias (decoded zero)."""
     from ht_service.episodes import EpisodeWriter
 
+    metadata = dict(metadata or {})
+    if str(sensors.audio_dtype) == "uint16":
+        for key in ("adc_bias", "adc_scale"):
+            value = getattr(sensors, key, None)
+            if value is not None and key not in metadata:
+                metadata[key] = float(value)
     return EpisodeWriter(
         path,
         task=task,

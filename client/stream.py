@@ -41,6 +41,7 @@ log = logging.getLogger(__name__)
 PROTOCOL_VERSION = 1
 FATAL_CLOSE_CODES = frozenset({1003, 1009, 4400, 4401, 4409, 4422})
 AUDIO_DTYPES = ("int16", "uint16", "int32", "float32")
+DEFAULT_BUNDLE_FRAME_RATE_HZ = 30.0  # the paper's camera rate, which frame offsets count in
 
 
 class StreamFatalError(RuntimeError):
@@ -488,14 +489,21 @@ class StreamClient:
             self._ws = None
 
     def _apply_welcome(self, welcome: dict) -> None:
-        window = float(welcome.get("audio_window_s", 2.0))
+        window = float(welcome.get("audio_window_s") or 2.0)
         offsets = welcome.get("frame_offsets") or [-45]
         span = max(abs(int(k)) for k in offsets) + 8
+        # The offsets count frames at the bundle's frame rate (the rate it was trained at), not
+        # this camera's: a 60 Hz camera still needs 1.5 s of frames for offset -45 of a 30 Hz
+        # bundle. A server that does not say its rate: assume the paper's 30 Hz or this camera's,
+        # whichever keeps more.
+        bundle_rate = welcome.get("camera_rate_hz")
+        if not isinstance(bundle_rate, (int, float)) or not bundle_rate > 0:
+            bundle_rate = min(self.camera_rate_hz, DEFAULT_BUNDLE_FRAME_RATE_HZ)
         limits = welcome.get("limits") or {}
         with self._lock:
             self.welcome = welcome
             self._audio_history_s = window + self.history_margin_s
-            self._frame_history_s = span / self.camera_rate_hz + self.history_margin_s
+            self._frame_history_s = span / float(bundle_rate) + self.history_margin_s
             if limits.get("max_audio_block_samples"):
                 self._max_block = int(limits["max_audio_block_samples"])
             if limits.get("max_message_bytes"):

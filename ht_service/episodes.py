@@ -275,7 +275,8 @@ class EpisodeWriter:
         """Append one camera frame (JPEG bytes, stored as is) with its capture time."""
         f = self._require_open()
         if not isinstance(jpeg, (bytes, bytearray, memoryview)) or len(jpeg) == 0:
-            raise ValueError("jpeg must be non-empty bytes")
+            what = f"{len(jpeg)} bytes" if isinstance(jpeg, (bytes, bytearray)) else type(jpeg)
+            raise ValueError(f"jpeg must be non-empty bytes, got {what}")
         t = _check_finite("capture_time_s", capture_time_s)
         if t < self._last_frame_time:
             raise ValueError(
@@ -322,7 +323,10 @@ class EpisodeWriter:
                     "q", shape=(0, 7), maxshape=(None, 7), dtype="float64", chunks=(512, 7)
                 )
         if (q is not None) != self._has_q:
-            raise ValueError("q must be given for every step or for none")
+            which = "has q but the first step had none" if q is not None else "has no q"
+            raise ValueError(
+                f"q must be given for every step or for none: step {self._n_steps} {which}"
+            )
         if q is not None:
             qa = np.asarray(q, dtype=np.float64)
             if qa.shape != (7,) or not np.all(np.isfinite(qa)):

@@ -93,7 +93,7 @@ def apply_delta(t: np.ndarray, delta: np.ndarray) -> np.ndarray:
     if d.shape[-1:] != (6,):
         raise ValueError(f"delta must have shape (..., 6), got {d.shape}")
     if not np.all(np.isfinite(d)):
-        raise ValueError("delta contains non-finite values")
+        raise ValueError(f"delta contains non-finite values: {d.tolist()!r}")
     out = np.array(np.broadcast_to(pose, np.broadcast_shapes(pose.shape, (*d.shape[:-1], 4, 4))))
     out[..., :3, 3] = out[..., :3, 3] + d[..., :3]
     out[..., :3, :3] = euler_to_matrix(d[..., 3:]) @ out[..., :3, :3]

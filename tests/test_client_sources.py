@@ -165,3 +165,24 @@ def test_episode_replay_sends_recorded_gaps_as_counter_jumps(tmp_path) -> None:
     assert sorted(sent) == sorted(recorded)
     for k, row in recorded.items():
         np.testing.assert_array_equal(sent[k], row)
+
+
+def test_recorder_keeps_the_sensors_adc_calibration(tmp_path) -> None:
+    """A uint16 source's ADC bias/scale go into the episode: training decodes with them and the
+    recorder fills dropped input with the bias (decoded zero), not the frontend's default."""
+    from client.runner import open_writer
+    from ht_service.episodes import EpisodeReader
+
+    class Adc:
+        audio_rate_hz, audio_channels, audio_dtype, camera_rate_hz = 1000, 1, "uint16", 30.0
+        adc_bias, adc_scale = 1800.0, 1500.0
+
+    w = open_writer(tmp_path / "a.h5", Adc(), task="t", setting="s", control_rate_hz=30.0,
+                    metadata={"source": "test"})  # fmt: skip
+    w.add_audio(np.full((5, 1), 2500, np.uint16), 0, 0.0)
+    w.add_audio(np.full((5, 1), 2500, np.uint16), 8, 0.008)
+    w.add_step(0.0, np.eye(4))
+    w.finish()
+    with EpisodeReader(tmp_path / "a.h5") as r:
+        assert r.meta["metadata"] == {"source": "test", "adc_bias": 1800.0, "adc_scale": 1500.0}
+        np.testing.assert_array_equal(r.audio[5:8, 0], 1800)

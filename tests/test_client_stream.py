@@ -478,3 +478,18 @@ def test_a_malformed_chunk_fails_the_request_and_keeps_the_session() -> None:
             assert chunk.request_id == r2 and client.stats.connects == 1
     finally:
         server.kill()
+
+
+def test_welcome_sets_history_from_the_bundle_rate_and_accepts_vision_only() -> None:
+    """Frame offsets count frames at the bundle's rate: a 60 Hz camera serving a 30 Hz bundle
+    must keep 1.5 s of frames for offset -45 (not 45/60 s). A vision-only bundle's welcome has
+    ``audio_window_s: null``, which must not break the session."""
+    c = StreamClient("ws://127.0.0.1:1/v1/stream", audio_rate_hz=RATE, audio_channels=4,
+                     audio_dtype="uint16", camera_rate_hz=60.0, history_margin_s=0.1)  # fmt: skip
+    base = {"type": "welcome", "frame_offsets": [-45, -30, -15, 0], "audio_window_s": 2.0}
+    c._apply_welcome(base)
+    assert c._frame_history_s == pytest.approx(53 / 30 + 0.1)  # no rate given: 30 Hz assumed
+    c._apply_welcome({**base, "camera_rate_hz": 15.0})
+    assert c._frame_history_s == pytest.approx(53 / 15 + 0.1)
+    c._apply_welcome({**base, "audio_window_s": None, "uses_audio": False})
+    assert c._audio_history_s == pytest.approx(2.1)

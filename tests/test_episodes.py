@@ -111,6 +111,11 @@ def test_writer_errors_and_abort(tmp_path: Path) -> None:
         w.add_audio(np.zeros((10, 4), np.int16), 5, 0.0)
     with pytest.raises(ValueError, match="ee_pose"):
         w.add_step(0.0, np.eye(3))
+    with pytest.raises(ValueError, match="non-empty bytes, got 0 bytes"):
+        w.add_frame(b"", 0.0)
+    w.add_step(0.0, np.eye(4), q=np.zeros(7))
+    with pytest.raises(ValueError, match="step 1 has no q"):
+        w.add_step(0.1, np.eye(4))
     assert (tmp_path / "x.h5.partial").exists()
     w.abort()
     assert not (tmp_path / "x.h5.partial").exists() and not (tmp_path / "x.h5").exists()
@@ -153,12 +158,12 @@ def test_gap_fill_value_and_old_files_with_held_gaps(tmp_path: Path) -> None:
     assert gap_fill_value("int16") == 0 and gap_fill_value("float32") == 0
     assert gap_fill_value("uint16") == round(DEFAULT_ADC_BIAS)
     assert gap_fill_value("uint16", 2047.6) == 2048
-    with pytest.raises(ValueError, match="adc_bias.*70000"):
+    with pytest.raises(ValueError, match=r"adc_bias.*70000"):
         gap_fill_value("uint16", 70000)
-    with pytest.raises(ValueError, match="audio_dtype.*'int8'"):
+    with pytest.raises(ValueError, match=r"audio_dtype.*'int8'"):
         gap_fill_value("int8")
     kw = dict(task="t", setting="s", audio_rate_hz=1000, audio_channels=1, audio_dtype="uint16")
-    with pytest.raises(ValueError, match="adc_bias.*'high'"):
+    with pytest.raises(ValueError, match=r"adc_bias.*'high'"):
         EpisodeWriter(tmp_path / "bad.h5", metadata={"adc_bias": "high"}, **kw)
     path = tmp_path / "old.h5"
     with EpisodeWriter(path, **kw) as w:
@@ -184,8 +189,21 @@ def test_gap_fill_value_and_old_files_with_held_gaps(tmp_path: Path) -> None:
         assert f32.dtype == np.float32
         np.testing.assert_array_equal(f32[10:15, 0], 0.0)
         assert f32[0, 0] == np.float32((3000 - 2061.5) * np.float32(1 / np.float32(2400)))
-        with pytest.raises(ValueError, match="fill_value 1.5"):
+        with pytest.raises(ValueError, match=r"fill_value 1\.5"):
             r.audio_gap_filled(1.5)
+
+
+def test_default_adc_calibration_is_the_frontends() -> None:
+    fe = pytest.importorskip("ht_service.frontend")
+    from ht_service.episodes import DEFAULT_ADC_SCALE
+
+    cfg = fe.FrontendConfig()
+    assert (cfg.adc_bias, cfg.adc_scale) == (DEFAULT_ADC_BIAS, DEFAULT_ADC_SCALE)
+    # the fill value decodes to exactly 0.0 through the frontend's own decoding
+    fill = np.full((4000, 2), gap_fill_value("uint16", cfg.adc_bias), np.uint16)
+    spec = fe.spectrogram(fill, 16000, cfg.without_normalization())
+    zeros = fe.spectrogram(np.zeros((4000, 2), np.float32), 16000, cfg.without_normalization())
+    np.testing.assert_array_equal(spec, zeros)
 
 
 _KILLED_WRITER = textwrap.dedent(

@@ -16,19 +16,34 @@ from client.safety import SafetyLayer
 DT = 1 / 30
 
 
+OBS_TIMES: dict[int, float] = {}  # request id -> observation time, of the latest _setup
+
+
 def _tagged_policy(horizon: int):
     """Chunk k's action i is tagged so executed actions can be traced: dx = 1e-4 * k,
     dy = 1e-5 * i (small, so the safety layer passes them unchanged)."""
     counter = {"k": 0}
+    OBS_TIMES.clear()
 
     def fn(t_obs: float) -> np.ndarray:
         counter["k"] += 1
+        OBS_TIMES[counter["k"]] = t_obs
         a = np.zeros((horizon, 6))
         a[:, 0] = 1e-4 * counter["k"]
         a[:, 1] = 1e-5 * np.arange(horizon)
         return a
 
     return fn
+
+
+def _assert_on_schedule(infos) -> None:
+    """Every executed action i of a chunk observed at t_obs ran at the tick t_obs + i dt: the
+    step it was trained for (the dataset's target i for step t is action t + i)."""
+    ran = [i for i in infos if i.request_id is not None]
+    assert ran
+    for info in ran:
+        t_obs = OBS_TIMES[info.request_id]
+        assert info.time_s == pytest.approx(t_obs + info.action_index * DT)
 
 
 def _setup(latency_s: float, horizon: int = 8, h: int = 2, **kw):
@@ -46,50 +61,77 @@ def _trace(infos) -> list[tuple[int, int] | None]:
 
 
 def test_min_horizon() -> None:
-    assert min_horizon(2, 0.0, DT) == 2
+    assert min_horizon(2, 0.0, DT) == 3  # even an instant reply is used from the next tick
     assert min_horizon(2, DT, DT) == 3
     assert min_horizon(2, 0.1, DT) == 5
     assert min_horizon(2, 0.101, DT) == 6
-    assert bridge_horizon(2, 0.0, DT) == 2 and bridge_horizon(2, DT, DT) == 2
-    assert bridge_horizon(2, 0.1, DT) == 6  # the 100 ms schedule below uses index 5
+    assert bridge_horizon(2, 0.0, DT) == 3 and bridge_horizon(2, DT, DT) == 3
+    assert bridge_horizon(2, 0.1, DT) == 7  # the 100 ms schedule below uses index 6
+
+
+def test_actions_run_at_the_step_they_were_trained_for() -> None:
+    """Training's target i for the observation of step t is the action recorded at step t + i
+    (commanded at that step's time, as every recorder does). So a chunk observed at t_obs must
+    run its action i at the tick t_obs + i dt, not a tick later: a one-step lag would, e.g.,
+    keep descending for one more step after the audio heard the contact."""
+    clock = ManualClock()
+    arm = KinematicArm(clock)
+
+    def planned(t_obs: float) -> np.ndarray:  # action i carries the step index it is for
+        a = np.zeros((8, 6))
+        a[:, 0] = 1e-5 * (round(t_obs / DT) + np.arange(8))
+        return a
+
+    for latency in (0.0, 0.05, 0.1):
+        infos: list = []
+        ex = Executor(SafetyLayer(arm, clock), LocalPolicy(planned, clock, latency), clock,
+                      on_tick=infos.append)  # fmt: skip
+        t0 = clock.now()
+        ex.run(max_ticks=20)
+        ran = [i for i in infos if i.requested is not None]
+        assert len(ran) >= 12
+        for info in ran:
+            step = round((info.time_s - t0) / DT)
+            assert round(info.requested[0] / 1e-5) == step + round(t0 / DT), latency
 
 
 def test_horizon_between_the_two_rules_runs_h_fresh_but_holds_between_chunks(caplog) -> None:
-    ex, _arm, _, _, infos = _setup(latency_s=0.1, horizon=5)
+    ex, _arm, _, _, infos = _setup(latency_s=0.1, horizon=6)
     with caplog.at_level(logging.INFO, logger="client.executor"):
         stats = ex.run(max_ticks=12)
     assert not stats.horizon_short
     assert any("would bridge it" in r.message for r in caplog.records)
-    # Chunk 1 runs 2, 3 (fresh) and 4 (bridging); tick 6 has nothing; chunk 2 arrives at 7.
-    assert _trace(infos)[3:9] == [(1, 2), (1, 3), (1, 4), None, (2, 2), (2, 3)]
+    # Chunk 1 runs 3, 4 (fresh) and 5 (bridging); tick 6 has nothing; chunk 2 arrives at 7.
+    assert _trace(infos)[3:9] == [(1, 3), (1, 4), (1, 5), None, (2, 3), (2, 4)]
+    _assert_on_schedule(infos)
 
 
 def test_zero_latency_runs_h_fresh_actions_per_chunk() -> None:
     ex, _arm, _, _, infos = _setup(latency_s=0.0)
     stats = ex.run(max_ticks=9)
-    # Tick 0 requests; each chunk's first two actions then run back to back.
-    assert _trace(infos) == [None, (1, 0), (1, 1), (2, 0), (2, 1), (3, 0), (3, 1), (4, 0), (4, 1)]
-    assert stats.dropped_due == 0 and stats.stale_replies == 0 and stats.starved_ticks == 0
+    # Tick 0 requests; each reply is used from the next tick, where its action 0 (for the
+    # observation's own tick) has passed; its actions 1 and 2 then run back to back.
+    assert _trace(infos) == [None, (1, 1), (1, 2), (2, 1), (2, 2), (3, 1), (3, 2), (4, 1), (4, 2)]
+    assert stats.dropped_due == 4 and stats.stale_replies == 0 and stats.starved_ticks == 0
+    _assert_on_schedule(infos)
     # Every executed action reached the arm unchanged (tags visible in the commanded deltas).
     executed = [i for i in infos if i.action is not None]
-    np.testing.assert_allclose(executed[2].action[:2], [2e-4, 0.0], atol=1e-7)
-    np.testing.assert_allclose(executed[3].action[:2], [2e-4, 1e-5], atol=1e-7)
+    np.testing.assert_allclose(executed[2].action[:2], [2e-4, 1e-5], atol=1e-7)
+    np.testing.assert_allclose(executed[3].action[:2], [2e-4, 2e-5], atol=1e-7)
 
 
 def test_latency_drops_already_due_actions_and_bridges_with_the_old_chunk() -> None:
-    # 100 ms = 3 control periods: on arrival, actions 0 and 1 (due at +1 and +2 dt) are late.
+    # 100 ms = 3 control periods: on arrival, actions 0, 1 and 2 (for ticks 0, 1, 2) are late.
     ex, arm, _clock, _, infos = _setup(latency_s=0.1)
     stats = ex.run(max_ticks=15)
     trace = _trace(infos)
     assert trace[:3] == [None, None, None]
-    # Chunk 1 arrives at tick 3 and runs action 2 (due at 3 dt); after 2 fresh actions (tick 4)
-    # chunk 2 is requested at t = 4 dt and arrives at tick 7; ticks 5, 6 run chunk 1's 4 and 5.
-    assert trace[3:11] == [(1, 2), (1, 3), (1, 4), (1, 5), (2, 2), (2, 3), (2, 4), (2, 5)]
-    for info in infos[3:]:
-        # Each action ran exactly at its due time t_obs + (i + 1) dt.
-        t_obs = {1: 0.0, 2: 4 * DT, 3: 8 * DT, 4: 12 * DT}[info.request_id]
-        assert info.time_s == pytest.approx(t_obs + (info.action_index + 1) * DT)
-    assert stats.dropped_due == 2 * 3
+    # Chunk 1 arrives at tick 3 and runs action 3 (for tick 3); after 2 fresh actions (tick 4)
+    # chunk 2 is requested at t = 4 dt and arrives at tick 7; ticks 5, 6 run chunk 1's 5 and 6.
+    assert trace[3:11] == [(1, 3), (1, 4), (1, 5), (1, 6), (2, 3), (2, 4), (2, 5), (2, 6)]
+    assert OBS_TIMES[2] == pytest.approx(4 * DT) and OBS_TIMES[3] == pytest.approx(8 * DT)
+    _assert_on_schedule(infos)  # each action ran exactly at the tick t_obs + i dt
+    assert stats.dropped_due == 3 * 3
     assert stats.starved_ticks == 0 and not stats.horizon_short
     assert ex.safety.interventions["watchdog"] == 0  # the arm never had to wait
     assert arm.holds == 1  # only the hold at the end of run()
@@ -103,12 +145,15 @@ def test_short_horizon_warns_starves_and_the_watchdog_holds(caplog) -> None:
         stats = ex.run(max_ticks=40)
     assert stats.horizon_short
     assert any("too short for the measured latency" in r.message for r in caplog.records)
-    assert _trace(infos)[3:9] == [(1, 2), (1, 3), None, None, (2, 2), (2, 3)]
+    # Chunk 1 arrives at tick 3 and has one fresh action left (3); chunk 2, asked for at once
+    # (observed at tick 3), arrives at tick 6 with again only its action 3.
+    assert _trace(infos)[3:10] == [(1, 3), None, None, (2, 3), None, None, (3, 3)]
+    _assert_on_schedule(infos)
     assert stats.starved_ticks >= 2
-    # Held at tick 5, one period after the last command (tick 4).
+    # Held at tick 4, one period after the last command (tick 3).
     assert ex.safety.interventions["watchdog"] >= 1 and arm.holds >= 1
     assert (
-        infos[5].safety is None and ex.safety.interventions["watchdog"] == stats.starved_ticks // 2
+        infos[4].safety is None and ex.safety.interventions["watchdog"] == stats.starved_ticks // 2
     )
 
 
@@ -167,9 +212,11 @@ def test_a_late_loop_skips_ticks_and_their_actions() -> None:
     times = [round(i.time_s / DT, 6) for i in infos]
     assert times == [0, 1, 2, 3, 4, 6, 7, 8]
     # Tick 5 dt was skipped, not run late, and chunk 3 (observed at 4 dt, seen at 6 dt) lost
-    # its action for 5 dt; the schedule carried on on the grid.
-    assert _trace(infos) == [None, (1, 0), (1, 1), (2, 0), (2, 1), (3, 1), (3, 2), (4, 0)]
-    assert stats.missed_ticks == 1 and stats.dropped_due == 1
+    # its actions for 4 dt and 5 dt; the schedule carried on on the grid.
+    assert _trace(infos) == [None, (1, 1), (1, 2), (2, 1), (2, 2), (3, 2), (3, 3), (4, 1)]
+    _assert_on_schedule(infos)
+    # each chunk's action 0 (for its observation's own tick), and chunk 3's action 1
+    assert stats.missed_ticks == 1 and stats.dropped_due == 4 + 1
 
 
 def test_run_duration_and_control_dt_mismatch() -> None:

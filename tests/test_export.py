@@ -176,3 +176,26 @@ def test_ht_export_command_on_a_run_folder(tmp_path, episodes) -> None:
     assert ht_main(["export", str(run), "--out", str(tmp_path / "b2")]) == 1
     assert not (tmp_path / "b2").exists()
     assert ht_main(["export", str(run), "--out", str(tmp_path / "b2"), "--random-only"]) == 0
+
+
+@pytest.mark.parametrize("variant", ["byola", "mlp_fusion"])
+def test_other_variants_export_and_serve_like_torch(tmp_path, episodes, variant) -> None:
+    """The BYOL-A encoder (its own frontend preset) and the MLP fusion head export too."""
+    from ht_service.episodes import EpisodeReader
+    from ht_service.frontend import FrontendConfig, spectrogram
+    from ht_service.runtime import BundlePolicy, select_frame_indices
+
+    net, cfg, norm, path = make_tiny_bundle(tmp_path / variant, episodes[:1], variant=variant)
+    m = json.loads((path / "manifest.json").read_text())
+    assert m["variant"] == variant and m["frontend"]["name"] == cfg.audio_preset
+    policy = BundlePolicy(path)
+    r = EpisodeReader(episodes[0])
+    t = float(r.frame_times_s[40])
+    idx = select_frame_indices(r.frame_times_s, t, cfg.frame_offsets, 30.0)
+    end = r.sample_at_time(t)
+    frames = [r.frame(i) for i in idx]
+    got = policy.act(frames, r.audio[:end], 32000)
+    spec = spectrogram(r.audio[:end], 32000, FrontendConfig.from_dict(m["frontend"]))[None]
+    with torch.no_grad():
+        ref = net(torch.from_numpy(policy.preprocess_frames(frames)[None]), torch.from_numpy(spec))
+    np.testing.assert_allclose(got, ref.numpy()[0] * norm.action_std + norm.action_mean, atol=1e-5)

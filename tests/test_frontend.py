@@ -532,3 +532,23 @@ def test_bench_frontend_runs_and_reports_json() -> None:
         timeout=60,
     )
     assert bad.returncode == 2 and "unknown benchmark" in bad.stderr
+
+
+def test_non_contiguous_and_byteswapped_inputs_and_numpy_masks() -> None:
+    x = (RNG.standard_normal((30000, 4)) * 3000).astype(np.int16)
+    ref = fe.spectrogram(x, 32000, PAPER)
+    np.testing.assert_array_equal(fe.spectrogram(np.asfortranarray(x), 32000, PAPER), ref)
+    np.testing.assert_array_equal(fe.spectrogram(x.astype(">i2"), 32000, PAPER), ref)
+    wide = np.zeros((30000, 8), np.int16)
+    wide[:, ::2] = x
+    np.testing.assert_array_equal(fe.spectrogram(wide[:, ::2], 32000, PAPER), ref)
+    mask = np.array([True, True, False, True])
+    np.testing.assert_array_equal(
+        fe.spectrogram(x, 32000, PAPER, channel_mask=mask),
+        fe.spectrogram(x[:, [0, 1, 3]].copy(), 32000, PAPER),
+    )
+    st = StreamingFrontend(PAPER, 4, 32000, dtype=np.int16, channel_mask=mask)
+    st.push(x)
+    np.testing.assert_array_equal(
+        st.window().spectrogram, fe.spectrogram(x, 32000, PAPER, channel_mask=mask)
+    )

@@ -12,6 +12,7 @@ torch = pytest.importorskip("torch")
 frontend = pytest.importorskip("ht_service.frontend")
 
 from ht_service.episodes import EpisodeReader  # noqa: E402
+from ht_service.imaging import ImageSpec  # noqa: E402
 from ht_service.policy.config import VARIANTS, ByolConfig, ModelConfig, TrainConfig  # noqa: E402
 from ht_service.policy.dataset import (  # noqa: E402
     StepDataset,
@@ -290,5 +291,33 @@ def test_episodes_must_share_the_runs_adc_calibration_and_control_rate(tmp_path:
     with pytest.raises(ValueError, match=r"a\.h5: metadata adc_bias=2100 differs .*=2061"):
         load_episode_data(tmp_path / "a.h5", cfg, fcfg)
     _gap_episode(tmp_path / "b.h5", {}, control_rate_hz=20.0)
-    with pytest.raises(ValueError, match=r"b\.h5: control_rate_hz 20.0 differs .* 30.0"):
+    with pytest.raises(
+        ValueError, match=r"b\.h5: control_rate_hz 20.0 differs .* 30.0.*--control-rate 20"
+    ):
         load_episode_data(tmp_path / "b.h5", cfg, fcfg)
+    e = load_episode_data(tmp_path / "b.h5", ModelConfig.tiny(control_rate_hz=20.0), fcfg)
+    assert e.n_steps == 80
+    with pytest.raises(ValueError, match="control_rate_hz must be a positive number, got 0"):
+        ModelConfig.tiny(control_rate_hz=0)
+
+
+def test_training_images_equal_serving_preprocessing(episodes: Path) -> None:
+    """Without augmentation a batch holds exactly what serving feeds the vision encoder:
+    ``imaging.preprocess`` (resize short side, centre crop, float 0..255) of the decoded JPEG,
+    at the frames ``runtime.frame_indices`` picks for the step's time."""
+    from ht_service.imaging import preprocess
+    from ht_service.runtime import frame_indices
+
+    cfg = ModelConfig.tiny("vision_only", image=ImageSpec(resize_short=40, crop=36))
+    path = episodes / "ep_0001.h5"
+    e = load_episode_data(path, cfg, None)
+    norm = compute_normalization([e], TCFG, None)
+    ds = StepDataset([e], cfg, norm, TCFG)
+    rows = np.array([0, 7, 30])
+    b = ds.batch(rows, augment=False)
+    with EpisodeReader(path) as r:
+        _, idx = frame_indices(r.frame_times_s, r.step_times_s, cfg.frame_offsets, 30.0)
+        for k, t in enumerate(rows):
+            want = np.stack([preprocess(r.frame(int(i)), cfg.image) for i in idx[t]])
+            assert b["images"][k].dtype == torch.float32
+            np.testing.assert_array_equal(b["images"][k].numpy(), want)

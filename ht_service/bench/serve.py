@@ -56,8 +56,11 @@ def _summ(xs: list[float]) -> dict[str, float]:
     return {"median_ms": _pct(xs, 50), "min_ms": min(xs), "p90_ms": _pct(xs, 90), "n": len(xs)}
 
 
-def build_paper_bundle(cache: Path, episodes: list[Path]) -> tuple[Any, Any, Any, Path]:
-    """ModelConfig.paper() with random weights, exported (reused from ``cache`` if present)."""
+def build_paper_bundle(
+    cache: Path, episodes: list[Path], model: str = "paper"
+) -> tuple[Any, Any, Any, Path]:
+    """ModelConfig.paper() (or ``tiny``, for a smoke test) with random weights, exported once
+    (reused from ``cache`` if present)."""
     import torch
 
     from ht_service.export import export_bundle
@@ -65,9 +68,9 @@ def build_paper_bundle(cache: Path, episodes: list[Path]) -> tuple[Any, Any, Any
     from ht_service.policy import ModelConfig, Normalization, PolicyNet
 
     torch.manual_seed(0)
-    cfg = ModelConfig.paper()
+    cfg = ModelConfig.named(model)
     net = PolicyNet(cfg).eval()
-    out = cache / "paper_bundle"
+    out = cache / f"{model}_bundle"
     rng = np.random.default_rng(0)
     fc = FrontendConfig.preset(cfg.audio_preset)
     mean, std = rng.normal(-30, 5, fc.n_bins), rng.uniform(5, 15, fc.n_bins)
@@ -388,6 +391,10 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     parser.add_argument("--cache", default=None, help="folder for the exported paper bundle")
     parser.add_argument("--parts", default="abc", help="which parts to run (default abc)")
+    parser.add_argument(
+        "--model", choices=("paper", "tiny"), default="paper",
+        help="model size (tiny: a quick check of the benchmark itself)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
 
     from ht_service.synthetic import write_synthetic_dataset
@@ -397,11 +404,11 @@ def main(argv: list[str] | None = None) -> int:
     eps_dir = cache / "episodes"
     episodes = sorted(eps_dir.glob("*.h5")) or write_synthetic_dataset(eps_dir, 1, seed=0)
     t0 = time.perf_counter()
-    net, _cfg, _norm, bundle = build_paper_bundle(cache, episodes)
+    net, _cfg, _norm, bundle = build_paper_bundle(cache, episodes, args.model)
     from ht_service.policy import count_parameters
 
     out: dict[str, Any] = {
-        "model": {"config": "paper", "parameters": count_parameters(net)["total"]},
+        "model": {"config": args.model, "parameters": count_parameters(net)["total"]},
         "cpu_count": os.cpu_count(),
         "load_average_1min_at_start": os.getloadavg()[0],
         "bundle_seconds": time.perf_counter() - t0,
@@ -419,7 +426,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(out, indent=2))
     else:
-        print(f"model: paper, {out['model']['parameters'] / 1e6:.1f} M parameters")
+        print(f"model: {args.model}, {out['model']['parameters'] / 1e6:.1f} M parameters")
     a, b, c = out.get("a_ort_vs_torch"), out.get("b_cached_tick"), out.get("c_ws_sessions")
     if not args.json and a:
         print(

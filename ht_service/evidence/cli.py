@@ -56,6 +56,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     est.add_argument("out", help="run folder whose timings to use (e.g. the smoke run)")
     est.add_argument("--preset", choices=("smoke", "compact", "paper"), default="compact")
     est.add_argument("--avid", action="store_true", help="count the AVID variants too")
+    est.add_argument(
+        "--step-stride",
+        type=int,
+        help="assume this training step stride (default: the "
+        "preset's, where `ht train` supports it)",
+    )
+    est.add_argument(
+        "--basis",
+        choices=("wall", "cpu"),
+        default="wall",
+        help="wall: seconds as measured (at that machine's load); cpu: CPU seconds (an idle "
+        "machine, one core busy at a time)",
+    )
     est.add_argument("--json", action="store_true")
     est.set_defaults(func=_cmd_estimate)
 
@@ -135,11 +148,17 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     from ht_service.evidence.estimate import estimate
     from ht_service.evidence.presets import get_preset
 
-    est = estimate(args.out, get_preset(args.preset), avid=args.avid)
+    est = estimate(
+        args.out,
+        get_preset(args.preset),
+        avid=args.avid,
+        step_stride=args.step_stride,
+        basis=args.basis,
+    )
     if args.json:
         print(json.dumps(est, indent=2))
         return 0
-    print(f"preset {est['target']} from the timings in {est['measured_in']}:")
+    print(f"preset {est['target']} from the {args.basis} timings in {est['measured_in']}:")
     for k, v in est["stages_s"].items():
         print(f"  {k:>8}: {v / 60:6.1f} min")
     print(f"  {'total':>8}: {est['total_min']:6.1f} min  ({json.dumps(est['counts'])})")

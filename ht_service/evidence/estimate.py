@@ -44,34 +44,50 @@ def _fit(xs: list[float], ys: list[float]) -> tuple[float, float]:
     return float(a), float(b)
 
 
-def unit_costs(out: str | Path) -> dict[str, Any]:
-    """Per-unit wall times measured in a run folder."""
+def unit_costs(out: str | Path, basis: str = "wall") -> dict[str, Any]:
+    """Per-unit times measured in a run folder: `basis` "wall" (seconds on that machine at
+    that load) or "cpu" (CPU seconds of the processes: what an otherwise idle machine would
+    need with one core busy at a time, the pipeline's usual case)."""
+    if basis not in ("wall", "cpu"):
+        raise ValueError(f"basis must be 'wall' or 'cpu', got {basis!r}")
     t = read_jsonl(Path(out) / "timings.jsonl")
     by: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for row in t:
-        if row.get("ok", True):
+        if row.get("ok", True) and (basis == "wall" or row.get("cpu_s") is not None):
             by[row["stage"]].append(row)
+    col = "wall_s" if basis == "wall" else "cpu_s"
+    if not by:
+        raise ValueError(f"{out}: no {basis} timings recorded (timings.jsonl)")
+
+    def scale(r: dict[str, Any]) -> float:  # epoch wall seconds -> this basis
+        return 1.0 if basis == "wall" else float(r["cpu_s"]) / max(float(r["wall_s"]), 1e-9)
+
     demos = [r for r in by["demos"] if r.get("episodes")]
-    d_a, d_b = _fit([r["episodes"] for r in demos], [r["wall_s"] for r in demos])
+    d_a, d_b = _fit([r["episodes"] for r in demos], [r[col] for r in demos])
     steps = [(r["steps"], r["episodes"]) for r in demos if r.get("steps")]
     trains = [r for r in by["train"] if r.get("n_train_samples") and r.get("epoch_s")]
     epoch_work = sum(r["n_train_samples"] * len(r["epoch_s"]) for r in trains)
-    epoch_time = sum(sum(r["epoch_s"]) for r in trains)
+    epoch_time = sum(sum(r["epoch_s"]) * scale(r) for r in trains)
     per_sample_epoch = epoch_time / epoch_work if epoch_work else 0.0
     o_a, o_b = _fit(
         [r["n_train_samples"] for r in trains],
-        [r["wall_s"] - sum(r["epoch_s"]) for r in trains],
+        [max(0.0, r[col] - sum(r["epoch_s"]) * scale(r)) for r in trains],
     )
     by_rows = [r for r in by["byola"] if r.get("windows") and r.get("epochs")]
-    b_a, b_b = _fit([r["windows"] * r["epochs"] for r in by_rows], [r["wall_s"] for r in by_rows])
+    b_a, b_b = _fit([r["windows"] * r["epochs"] for r in by_rows], [r[col] for r in by_rows])
 
     def mean(stage: str) -> float:
         rows = by[stage]
-        return float(np.mean([r["wall_s"] for r in rows])) if rows else 0.0
+        return float(np.mean([r[col] for r in rows])) if rows else 0.0
 
     rollouts = read_jsonl(Path(out) / "rollouts.jsonl")
-    wall = sum(float(r.get("wall_s") or 0) for r in rollouts)
     sim = sum(float(r.get("sim_time_s") or 0) for r in rollouts)
+    if basis == "wall":
+        wall = sum(float(r.get("wall_s") or 0) for r in rollouts)
+        serve_start = mean("serve_start")
+    else:  # client and server CPU per bundle, server start-up included
+        wall = sum(float(r["cpu_s"]) for r in by["eval_bundle"])
+        serve_start = 0.0
     loads = [r["load1"] for r in t if "load1" in r]
     return {
         "demo_startup_s": d_a,
@@ -85,18 +101,33 @@ def unit_costs(out: str | Path) -> dict[str, Any]:
         "byola_startup_s": b_a,
         "byola_s_per_window_epoch": b_b,
         "export_s": mean("export"),
-        "serve_start_s": mean("serve_start"),
+        "serve_start_s": serve_start,
         "tsne_s": mean("tsne"),
         "rollout_s_per_sim_s": wall / sim if sim else 0.0,
         "rollout_overhead_s": 0.3,
+        "basis": basis,
         "mean_load1": float(np.mean(loads)) if loads else None,
         "n_timings": len(t),
     }
 
 
-def estimate(out: str | Path, target: Preset, *, avid: bool = False) -> dict[str, Any]:
-    """Seconds per stage for `target`, from the unit costs measured in run folder `out`."""
-    u = unit_costs(out)
+def estimate(
+    out: str | Path,
+    target: Preset,
+    *,
+    avid: bool = False,
+    step_stride: int | None = None,
+    basis: str = "wall",
+) -> dict[str, Any]:
+    """Seconds per stage for `target`, from the unit costs measured in run folder `out`.
+
+    `step_stride`: training samples every n-th control step; None = the preset's stride where
+    the installed trainer supports it, else 1 (every step)."""
+    u = unit_costs(out, basis)
+    if step_stride is None:
+        from ht_service.evidence.pipeline import trainer_supports
+
+        step_stride = target.train_step_stride if trainer_supports("--step-stride") else 1
     pipe = Pipeline.__new__(Pipeline)  # the plan only: no folder, no checks of files
     pipe.preset, pipe.tasks = target, tuple(target.demos)
     pipe.has_avid = avid
@@ -114,12 +145,12 @@ def estimate(out: str | Path, target: Preset, *, avid: bool = False) -> dict[str
     for item in items:
         n_train = (1 - VAL_FRACTION) * target.n_demos(item.task, item.data_pct) * steps
         train_s += u["train_overhead_s"] + u["train_overhead_s_per_sample"] * n_train
-        train_s += epochs * n_train * u["train_epoch_s_per_sample"]
+        train_s += epochs * n_train / step_stride * u["train_epoch_s_per_sample"]
     byola_epochs = target.byola_epochs or 2
     byola_s = 0.0
     if "byola" in pipe.variants:
         for task in pipe.tasks:
-            windows = target.n_demos(task) * steps
+            windows = target.n_demos(task) * steps / target.byola_window_stride
             byola_s += u["byola_startup_s"] + u["byola_s_per_window_epoch"] * windows * byola_epochs
     keys = pipe.eval_keys()
     bundles = {k.run for k in keys}
@@ -145,6 +176,7 @@ def estimate(out: str | Path, target: Preset, *, avid: bool = False) -> dict[str
             "demo_episodes": n_eps,
             "models": len(items),
             "epochs_max": epochs,
+            "train_step_stride": step_stride,
             "rollouts": len(keys),
             "simulated_s_max": sim_s,
         },

@@ -1,8 +1,9 @@
 """The evidence run: demonstrations -> BYOL-A -> training -> export -> serving -> rollouts ->
 t-SNE -> report, every stage resumable.
 
-Each stage calls the project's own commands (``ht sim demos``, ``ht train-byola``, ``ht train``,
-``ht export``, ``ht policy tsne`` in subprocesses; ``uvicorn ht_service:app`` per bundle) and
+Each stage calls the project's own commands (``ht sim demos``, ``ht train``, ``ht export``,
+``ht policy tsne`` in subprocesses; BYOL-A through ``python -m ht_service.evidence.jobs byola``,
+which is ``ht train-byola`` plus a window stride; ``uvicorn ht_service:app`` per bundle) and
 skips what is already complete in OUT, so an interrupted run continues where it stopped:
 
 - demonstrations: counted per task folder (stale ``*.partial`` files of a killed writer removed);
@@ -24,6 +25,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import resource
 import subprocess
 import sys
 import time
@@ -120,6 +122,19 @@ class EvalKey:
         )  # fmt: skip
 
 
+def trainer_supports(flag: str) -> bool:
+    """Whether `ht train` accepts `flag` (the pipeline uses newer trainer options only where
+    the installed trainer has them, and records which it used)."""
+    from ht_service.cli import build_parser
+
+    parser = build_parser()
+    for action in parser._subparsers._group_actions:  # argparse has no public API for this
+        train = getattr(action, "choices", {}).get("train")
+        if train is not None:
+            return any(flag in a.option_strings for a in train._actions)
+    return False
+
+
 def _avid_in(encoders: Path | None) -> bool:
     """Whether a converted encoders file (ht policy convert-weights) holds AVID audio weights."""
     if encoders is None:
@@ -167,6 +182,17 @@ class Pipeline:
                 self.has_avid = _avid_in(self.encoders)
         self.variants = BASE_VARIANTS + (PRETRAINED_VARIANTS if self.has_avid else ())
         self.reference = "avid" if self.has_avid else "scratch"
+        self._last_cpu_s: float | None = None
+        self.step_stride = 1
+        if preset.train_step_stride > 1:
+            if trainer_supports("--step-stride"):
+                self.step_stride = preset.train_step_stride
+            else:
+                self.log(
+                    f"[evidence] the preset asks for a training step stride of "
+                    f"{preset.train_step_stride}, but `ht train` has no --step-stride: training "
+                    "on every step (slower; docs/evidence.md)"
+                )
 
     # -- the plan ------------------------------------------------------------------------------
     def ablation_tasks(self) -> tuple[str, ...]:
@@ -225,6 +251,8 @@ class Pipeline:
             "avid_weights": self.has_avid,
             "n_models": len(self.run_items()),
             "n_rollouts": len(self.eval_keys()),
+            "train_step_stride_applied": self.step_stride,
+            "git_commit": _git_commit(),
         }
 
     # -- paths -----------------------------------------------------------------------------------
@@ -253,8 +281,16 @@ class Pipeline:
         self.log(f"[evidence] FAILED {stage} {name}: {error}")
         append_jsonl(self.out / FAILURES, {"stage": stage, "name": name, "error": error[-2000:]})
 
-    def _ht(self, args: list[str], log_name: str) -> tuple[bool, float, str]:
-        """Run `ht ARGS` in a subprocess with its output in logs/<log_name>.log."""
+    def _ht(
+        self,
+        args: list[str],
+        log_name: str,
+        module: str = "ht_service.cli",
+        prefix: list[str] | None = None,
+    ) -> tuple[bool, float, str]:
+        """Run `ht ARGS` (or `python -m MODULE PREFIX ARGS`) in a subprocess, its output in
+        logs/<log_name>.log."""
+        args = [*(prefix or []), *args]
         env = dict(os.environ)
         env.setdefault("MUJOCO_GL", "osmesa")
         threads = str(self.preset.threads)
@@ -262,14 +298,16 @@ class Pipeline:
         log_path = self.out / "logs" / f"{log_name}.log"
         log_path.parent.mkdir(parents=True, exist_ok=True)
         t0 = time.monotonic()
+        cpu0 = _cpu_children()
         with open(log_path, "ab") as f:
             f.write(f"$ ht {' '.join(args)}\n".encode())
             f.flush()
             rc = subprocess.call(
-                [sys.executable, "-m", "ht_service.cli", *args],
+                [sys.executable, "-m", module, *args],
                 stdout=f, stderr=subprocess.STDOUT, env=env,
             )  # fmt: skip
         wall = time.monotonic() - t0
+        self._last_cpu_s = round(_cpu_children() - cpu0, 3)
         tail = log_path.read_text(errors="replace")[-1500:]
         return rc == 0, wall, tail
 
@@ -323,8 +361,9 @@ class Pipeline:
             args = ["sim", "demos", "--task", task, "-n", str(missing), "--out", str(folder),
                     "--setting", setting, "--seed", str(start), "--render", f"{h}x{w}"]  # fmt: skip
             ok, wall, tail = self._ht(args, f"demos-{task}-{setting}")
-            self._timing("demos", f"{task}/{setting}", wall, ok, episodes=missing,
-                         render=f"{h}x{w}", steps=_count_steps(folder))  # fmt: skip
+            self._timing("demos", f"{task}/{setting}", wall, ok, cpu_s=self._last_cpu_s,
+                         episodes=missing, render=f"{h}x{w}",
+                         steps=_count_steps(folder))  # fmt: skip
             if not ok:
                 self._fail("demos", f"{task}/{setting}", tail)
                 raise RuntimeError(f"ht sim demos failed for {task}; see logs/demos-{task}.log")
@@ -352,17 +391,19 @@ class Pipeline:
             out = self.byola_dir(task)
             if (out / "training.json").exists():
                 continue
-            args = ["train-byola", "--episodes", str(self.demos_dir(task, "d100")),
-                    "--out", str(out), "--config", p.model_config, "--no-progress",
-                    "--threads", str(p.threads)]  # fmt: skip
+            args = ["--episodes", str(self.demos_dir(task, "d100")), "--out", str(out),
+                    "--config", p.model_config, "--threads", str(p.threads),
+                    "--window-stride", str(p.byola_window_stride)]  # fmt: skip
             if p.byola_epochs:
                 args += ["--epochs", str(p.byola_epochs)]
             if p.byola_batch_size:
                 args += ["--batch-size", str(p.byola_batch_size)]
-            ok, wall, tail = self._ht(args, f"byola-{task}")
+            ok, wall, tail = self._ht(
+                args, f"byola-{task}", module="ht_service.evidence.jobs", prefix=["byola"]
+            )
             rec = _read_json(out / "training.json")
-            self._timing("byola", task, wall, ok, windows=rec.get("windows"),
-                         epochs=rec.get("epochs"))  # fmt: skip
+            self._timing("byola", task, wall, ok, cpu_s=self._last_cpu_s,
+                         windows=rec.get("windows"), epochs=rec.get("epochs"))  # fmt: skip
             if not ok:
                 self._fail("byola", task, tail)
 
@@ -384,6 +425,8 @@ class Pipeline:
                                 ("--lr", p.lr), ("--patience", p.patience)):  # fmt: skip
                 if value is not None:
                     args += [flag, str(value)]
+            if self.step_stride > 1:
+                args += ["--step-stride", str(self.step_stride)]
             if self.encoders is not None:
                 args += ["--encoders", str(self.encoders)]
             if item.variant == "byola":
@@ -394,7 +437,7 @@ class Pipeline:
             ok, wall, tail = self._ht(args, f"train-{item.task}-{item.name}")
             rec = _read_json(out / "training.json")
             epoch_s = [m.get("time_s") for m in _read_metrics(out)]
-            self._timing("train", f"{item.task}/{item.name}", wall, ok,
+            self._timing("train", f"{item.task}/{item.name}", wall, ok, cpu_s=self._last_cpu_s,
                          n_train_samples=rec.get("n_train_samples"),
                          epochs=rec.get("epochs_completed"),
                          epoch_s=[e for e in epoch_s if e is not None])  # fmt: skip
@@ -408,7 +451,7 @@ class Pipeline:
                 continue
             args = ["export", str(run), "--out", str(bundle), "--force"]
             ok, wall, tail = self._ht(args, f"export-{item.task}-{item.name}")
-            self._timing("export", f"{item.task}/{item.name}", wall, ok)
+            self._timing("export", f"{item.task}/{item.name}", wall, ok, cpu_s=self._last_cpu_s)
             if not ok:
                 self._fail("export", f"{item.task}/{item.name}", tail)
 
@@ -437,6 +480,8 @@ class Pipeline:
                     tasks[item.task] = make_task(item.task, render_size=tuple(self.preset.render))
                 task = tasks[item.task]
                 self.log(f"[evidence] eval {item.task}/{item.name}: {len(keys)} rollouts")
+                t_bundle, cpu_bundle = time.monotonic(), _cpu_self() + _cpu_children()
+                n_done = 0
                 try:
                     with ServedBundle(
                         bundle,
@@ -446,8 +491,15 @@ class Pipeline:
                         self._timing("serve_start", f"{item.task}/{item.name}", srv.startup_s, True)
                         for key in keys:
                             self._one_rollout(rollout, task, srv.url, key)
+                            n_done += 1
                 except Exception as exc:  # one broken bundle must not end the whole run
                     self._fail("eval", f"{item.task}/{item.name}", repr(exc))
+                # client + server CPU (the server's is counted once it has exited)
+                cpu = _cpu_self() + _cpu_children() - cpu_bundle
+                self._timing(
+                    "eval_bundle", f"{item.task}/{item.name}", time.monotonic() - t_bundle,
+                    n_done == len(keys), rollouts=n_done, cpu_s=round(cpu, 3),
+                )  # fmt: skip
         finally:
             for task in tasks.values():
                 task.close()
@@ -490,7 +542,7 @@ class Pipeline:
                     str(self.demos_dir(task, "tsne")), "--out", str(png),
                     "--stride", str(p.tsne_stride)]  # fmt: skip
             ok, wall, tail = self._ht(args, f"tsne-{task}")
-            self._timing("tsne", task, wall, ok)
+            self._timing("tsne", task, wall, ok, cpu_s=self._last_cpu_s)
             if not ok:
                 self._fail("tsne", task, tail)
 
@@ -509,6 +561,32 @@ class Pipeline:
             self.log(f"[evidence] stage {stage}")
             getattr(self, f"stage_{stage}")()
             self._timing("stage", stage, time.monotonic() - t0, True)
+
+
+def _cpu_children() -> float:
+    """User + system CPU seconds of the finished child processes (subprocess jobs, servers)."""
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _cpu_self() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _git_commit() -> str | None:
+    """The checkout's commit, for the record (None outside a git checkout)."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
 
 
 def _read_json(path: Path) -> dict[str, Any]:

@@ -40,8 +40,12 @@ class Preset:
     batch_size: int | None = None
     lr: float | None = None
     patience: int | None = None
+    # train on every n-th control step only (consecutive 30 Hz samples are nearly identical):
+    # passed as `ht train --step-stride` when the trainer offers it (see docs/evidence.md)
+    train_step_stride: int = 1
     byola_epochs: int | None = None
     byola_batch_size: int | None = None
+    byola_window_stride: int = 1  # one BYOL-A window every n control steps
     seeds: tuple[int, ...] = (0, 1, 2)
     settings: tuple[str, ...] = ("train", "test")
     rollouts_per_seed: int = 7  # per task, setting, variant and training seed
@@ -103,6 +107,7 @@ PRESETS: dict[str, Preset] = {
         epochs=1,
         batch_size=32,
         byola_epochs=1,
+        byola_window_stride=4,
         seeds=(0,),
         rollouts_per_seed=1,
         duration_s=2.0,
@@ -117,9 +122,11 @@ PRESETS: dict[str, Preset] = {
         epochs=4,
         batch_size=32,
         patience=4,
+        train_step_stride=10,
         byola_epochs=2,
+        byola_window_stride=10,
         rollouts_per_seed=7,
-        ablation_rollouts_per_seed=20,
+        ablation_rollouts_per_seed=10,
     ),
     "paper": Preset(
         name="paper",

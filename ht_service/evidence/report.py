@@ -182,7 +182,12 @@ def claim_check(main: Sequence[dict[str, Any]], variants: Sequence[str]) -> list
         if not rows:
             continue
         best = max(rows, key=lambda x: x["diff"])
-        if best["ci95"][0] > 0:
+        if kv == 0 and all(r["diff"] == 0 for r in rows):
+            verdict = (
+                "no policy succeeded in this cell, with or without audio: the comparison says "
+                "nothing here"
+            )
+        elif best["ci95"][0] > 0:
             verdict = (
                 f"audio helps: {best['variant']} beats vision-only by "
                 f"{100 * best['diff']:+.1f} points, 95 % interval above zero"
@@ -284,22 +289,34 @@ def _plot_main(cells: dict[tuple, Cell], tasks, settings, variants, path: Path, 
     plt.close(fig)
 
 
-def _plot_ablations(panels: list[tuple[str, list[tuple[str, Cell]]]], path: Path) -> None:
+def _plot_ablations(grid: list[list[tuple[str, list[tuple[str, Cell]]]]], path: Path) -> None:
+    """One row of panels per task, one panel per ablation."""
     plt = _plt()
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.4), squeeze=False)
-    for ax, (title, rows) in zip(axes[0], panels, strict=True):
-        labels = [lab for lab, _ in rows]
-        ys = [100 * c["success_rate"] for _, c in rows]
-        lo = [y - 100 * c["ci95"][0] for y, (_, c) in zip(ys, rows, strict=True)]
-        hi = [100 * c["ci95"][1] - y for y, (_, c) in zip(ys, rows, strict=True)]
-        ax.bar(range(len(rows)), ys, 0.6, yerr=[lo, hi], capsize=3, color="tab:blue")
-        ax.set_xticks(range(len(rows)), labels, fontsize=8)
-        ax.set_ylim(0, 105)
-        ax.set_title(title, fontsize=9)
-    axes[0][0].set_ylabel("success % (95 % Wilson CI)")
+    ncols = max(len(row) for row in grid)
+    fig, axes = plt.subplots(
+        len(grid), ncols, figsize=(3.6 * ncols, 3.2 * len(grid)), squeeze=False
+    )
+    for ax in axes.flat:
+        ax.set_visible(False)
+    for r, row in enumerate(grid):
+        axes[r][0].set_ylabel("success % (95 % Wilson CI)")
+        for c, panel in enumerate(row):
+            _ablation_panel(axes[r][c], *panel)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _ablation_panel(ax: Any, title: str, rows: list[tuple[str, Cell]]) -> None:
+    ax.set_visible(True)
+    labels = [lab for lab, _ in rows]
+    ys = [100 * c["success_rate"] for _, c in rows]
+    lo = [y - 100 * c["ci95"][0] for y, (_, c) in zip(ys, rows, strict=True)]
+    hi = [100 * c["ci95"][1] - y for y, (_, c) in zip(ys, rows, strict=True)]
+    ax.bar(range(len(rows)), ys, 0.6, yerr=[lo, hi], capsize=3, color="tab:blue")
+    ax.set_xticks(range(len(rows)), labels, fontsize=8)
+    ax.set_ylim(0, 105)
+    ax.set_title(title, fontsize=9)
 
 
 # -- the report ----------------------------------------------------------------------------------
@@ -331,8 +348,9 @@ DIFFERENCES = """\
 """
 
 
-def _timing_table(timings: list[dict[str, Any]]) -> list[list[Any]]:
+def _timing_table(timings: list[dict[str, Any]], rollouts: list[dict[str, Any]]) -> list[list[Any]]:
     by_stage: dict[str, list[float]] = defaultdict(list)
+    by_stage["eval"] = [float(r["wall_s"]) for r in rollouts if r.get("wall_s") is not None]
     stage_total: dict[str, float] = {}
     for t in timings:
         if t.get("stage") == "stage":
@@ -503,7 +521,7 @@ def write_report(
         "latency). Success % [95 % Wilson CI] (mean reward)."
     )
     lines.append("")
-    panels: list[tuple[str, list[tuple[str, Cell]]]] = []
+    grid: list[list[tuple[str, list[tuple[str, Cell]]]]] = []
     dims = [
         ("data size", "data_pct", pre["data_pcts"], lambda x: f"{x} %"),
         ("executed steps h", "h", pre["h_values"], lambda x: f"h={x}"),
@@ -513,6 +531,7 @@ def write_report(
     for task in abl_tasks:
         trs = [r for r in abl if r["task"] == task]
         table_rows = []
+        panels: list[tuple[str, list[tuple[str, Cell]]]] = []
         for title, key, values, fmt in dims:
             plot_rows = []
             for val in values:
@@ -547,14 +566,16 @@ def write_report(
             )
         if plot_rows:
             panels.append((f"{task}: fusion", plot_rows))
+        if panels:
+            grid.append(panels)
         lines.append(f"### {task}")
         lines.append("")
         lines.append(
             _md_table(["ablation", "value", "rollouts", "success %", "reward"], table_rows)
         )
         lines.append("")
-    if panels:
-        _plot_ablations(panels, assets / "ablations.png")
+    if grid:
+        _plot_ablations(grid, assets / "ablations.png")
         lines += [f"![ablations]({rel}/ablations.png)", ""]
 
     lines.append("## t-SNE of the fused embeddings")
@@ -576,9 +597,13 @@ def write_report(
 
     lines.append("## Stage timings of this run")
     lines.append("")
-    trows = _timing_table(run["timings"])
+    trows = _timing_table(run["timings"], run["rollouts"])
     if trows:
-        lines.append(_md_table(["stage", "items", "mean s per item", "stage total s"], trows))
+        lines.append(
+            _md_table(
+                ["stage", "items (eval: rollouts)", "mean s per item", "stage total s"], trows
+            )
+        )
     rwall = [float(r["wall_s"]) for r in run["rollouts"] if r.get("wall_s") is not None]
     rsim = [float(r["sim_time_s"]) for r in run["rollouts"] if r.get("sim_time_s") is not None]
     if rwall and rsim and sum(rsim) > 0:
@@ -589,6 +614,8 @@ def write_report(
             "second, server and client on this machine)."
         )
     lines.append("")
+    if name == "smoke":
+        lines += _estimate_section(run["out"])
     if run["failures"]:
         lines.append("## Failures during the run")
         lines.append("")
@@ -616,6 +643,48 @@ def write_report(
     _write_raw(run, assets)
     (assets / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
     return md_path
+
+
+def _estimate_section(out: Path) -> list[str]:
+    """What the compact preset would take on this machine, extrapolated from this run."""
+    from ht_service.evidence.estimate import estimate
+    from ht_service.evidence.presets import get_preset
+
+    compact = get_preset("compact")
+    cols: dict[str, dict[str, Any]] = {}
+    for label, stride, basis in (
+        ("wall, every step", 1, "wall"),
+        ("wall, step stride 10", 10, "wall"),
+        ("CPU, every step", 1, "cpu"),
+        ("CPU, step stride 10", 10, "cpu"),
+    ):
+        try:
+            cols[label] = estimate(out, compact, step_stride=stride, basis=basis)
+        except Exception:  # an estimate must never cost the report
+            continue
+    if not cols:
+        return ["(No compact estimate: no timings recorded in this run.)", ""]
+    first = next(iter(cols.values()))
+    rows = [
+        [k, *(f"{e['stages_s'][k] / 60:.1f}" for e in cols.values())] for k in first["stages_s"]
+    ]
+    rows.append(["**total**", *(f"**{e['total_min']:.1f}**" for e in cols.values())])
+    load = first["unit_costs"].get("mean_load1")
+    load_text = f"{load:.1f}" if load is not None else "?"
+    return [
+        "## Compact preset: time extrapolated from this run",
+        "",
+        f"`ht evidence estimate` from this run's stage timings, for "
+        f"{first['counts']['models']} models and {first['counts']['rollouts']} rollouts "
+        "(upper bounds: full-length rollouts, maximum epochs), in minutes. *Wall*: as measured "
+        f"here, on 2 cores shared with other jobs (mean load average {load_text}). *CPU*: the "
+        "CPU seconds the processes used, which is what an otherwise idle machine needs with "
+        "one core busy at a time. 'Step stride 10' assumes `ht train` sampled every 10th "
+        "control step (it does not offer that yet; docs/evidence.md).",
+        "",
+        _md_table(["stage", *cols], rows),
+        "",
+    ]
 
 
 CSV_FIELDS = (

@@ -27,6 +27,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--patience", type=int)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--horizon", type=int, help="H predicted actions (default 8)")
+    t.add_argument(
+        "--control-rate",
+        type=float,
+        help="the episodes' control rate in Hz (default 30; every episode must have it)",
+    )
     t.add_argument("--frontend", help="audio frontend preset (default: the config's, paper16k)")
     t.add_argument("--val-fraction", type=float, help="share of episodes held out (default 0.2)")
     t.add_argument(
@@ -99,6 +104,8 @@ def _train(args: argparse.Namespace) -> int:
     if args.threads:
         overrides["num_threads"] = args.threads
     mcfg_over: dict = {"horizon": args.horizon} if args.horizon else {}
+    if args.control_rate:
+        mcfg_over["control_rate_hz"] = float(args.control_rate)
     if args.frontend:
         key = "byola_frontend_preset" if args.variant == "byola" else "frontend_preset"
         mcfg_over[key] = args.frontend

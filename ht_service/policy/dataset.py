@@ -165,12 +165,15 @@ def load_episode_data(
     with EpisodeReader(path) as r:
         if r.n_steps == 0:
             raise ValueError(f"{path}: episode has no control steps")
+        if r.n_frames == 0:
+            raise ValueError(f"{path}: episode has no camera frames")
         rate = float(r.meta["control_rate_hz"])
         if abs(rate - cfg.control_rate_hz) > 1e-6 * cfg.control_rate_hz:
             # actions are per-step deltas: at another rate the robot would move at another speed
             raise ValueError(
                 f"{path}: control_rate_hz {rate} differs from the model's control_rate_hz "
-                f"{cfg.control_rate_hz} (the bundle's, which the executor runs at)"
+                f"{cfg.control_rate_hz} (the bundle's, which the executor runs at); train with "
+                f"ModelConfig(control_rate_hz={rate}) (`ht train --control-rate {rate:g}`)"
             )
         cur, idx = frame_indices_for_steps(
             r.frame_times_s, r.step_times_s, cfg.frame_offsets, cfg.frame_rate_hz

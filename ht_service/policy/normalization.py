@@ -31,7 +31,10 @@ class Normalization:
         self.action_mean = np.asarray(self.action_mean, dtype=np.float64).reshape(-1)
         self.action_std = np.asarray(self.action_std, dtype=np.float64).reshape(-1)
         if self.action_mean.shape != self.action_std.shape:
-            raise ValueError("action_mean and action_std must have the same shape")
+            raise ValueError(
+                f"action_mean and action_std must have the same shape, got "
+                f"{self.action_mean.shape} and {self.action_std.shape}"
+            )
         if np.any(self.action_std <= 0):
             raise ValueError(f"action_std must be positive, got {self.action_std}")
         if self.audio_mean is not None:

@@ -170,7 +170,8 @@ def train(
     data = [load_episode_data(p, cfg, fcfg, frontend) for p in paths]
     by_name = {d.name: d for d in data}
     if len(by_name) != len(data):
-        raise ValueError("episode file names must be unique")
+        names = sorted({d.name for d in data if sum(x.name == d.name for x in data) > 1})
+        raise ValueError(f"episode file names must be unique, repeated: {names}")
     if state is not None:
         train_names, val_names = state["split"]["train"], state["split"]["val"]
         missing = sorted(set(train_names + val_names) - set(by_name))

@@ -102,6 +102,13 @@ class JobManager:
 
     def submit(self, job: Job) -> None:
         with self._lock:
+            active = sum(1 for j in self.jobs.values() if j.finished is None)
+            if active >= self.state.settings.max_jobs:
+                if job.tmpdir is not None:
+                    shutil.rmtree(job.tmpdir, ignore_errors=True)
+                raise ApiError(
+                    429, "busy", f"{active} scoring jobs are queued or running; try again later"
+                )
             self.jobs[job.id] = job
             finished = [j for j in self.jobs.values() if j.finished is not None]
             while len(finished) > self.state.settings.max_jobs:

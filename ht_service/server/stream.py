@@ -33,6 +33,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("ht_service.server")
 
 PROTOCOL_VERSION = 1
+_MESSAGE_TYPES = frozenset({"hello", "audio", "frame", "act", "ping", "bye"})
 MAX_FRAMES_PER_JOB = 1  # background encodes stay short, so a chunk never waits long behind one
 
 
@@ -174,7 +175,8 @@ class StreamHandler:
             raise SessionClose(4400, f"bad message: {exc}") from None
         if not isinstance(obj, dict) or not isinstance(obj.get("type"), str):
             raise SessionClose(4400, "bad message: expected a map with a string 'type'")
-        self.metrics.ws_messages_total.labels(type=obj["type"][:16]).inc()
+        kind = obj["type"] if obj["type"] in _MESSAGE_TYPES else "other"
+        self.metrics.ws_messages_total.labels(type=kind).inc()  # bounded label values
         return obj
 
     async def _send(self, obj: dict[str, Any]) -> None:

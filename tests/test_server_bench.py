@@ -1,0 +1,29 @@
+"""`python -m ht_service.bench serve` runs end to end (tiny model, short: a check of the script,
+not a measurement)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+pytest.importorskip("torch")
+
+
+def test_bench_serve_runs_and_reports_every_part(tmp_path, capsys) -> None:
+    from ht_service.bench.serve import main
+
+    code = main(
+        ["--model", "tiny", "--json", "--reps", "2", "--duration", "1.5", "--sessions", "1,2",
+         "--cache", str(tmp_path), "--threads", "1"]
+    )  # fmt: skip
+    assert code == 0
+    out = json.loads(capsys.readouterr().out)
+    a, b, c = out["a_ort_vs_torch"], out["b_cached_tick"], out["c_ws_sessions"]
+    assert a["max_abs_diff"] < 1e-4 and a["onnxruntime"]["n"] == 2
+    assert a["speedup_median"] > 0 and b["ratio_median"] > 0
+    assert b["tick_frames_cached"] == 4
+    assert set(c["results"]) == {"1", "2"}
+    one = c["results"]["1"]
+    assert one["chunks"] > 5 and one["p50_ms"] > 0 and one["p99_ms"] >= one["p50_ms"]
+    assert one["p99_fraction_of_budget"] == pytest.approx(one["p99_ms"] / (2 / 30 * 1e3))
