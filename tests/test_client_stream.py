@@ -420,8 +420,12 @@ def test_sync_mode_on_a_simulated_clock_costs_no_simulated_time() -> None:
             trace = [
                 None if i.request_id is None else (i.request_id, i.action_index) for i in infos
             ]
-            # Exactly the zero-latency schedule: every reply is there by the next tick.
-            assert trace == [None, (1, 0), (1, 1), (2, 0), (2, 1), (3, 0), (3, 1), (4, 0), (4, 1)]
+            # Exactly the zero-latency schedule: every reply is there by the next tick, which
+            # runs its action 1 (action i is for the tick t_obs + i dt; action 0's has passed).
+            assert trace == [None, (1, 1), (1, 2), (2, 1), (2, 2), (3, 1), (3, 2), (4, 1), (4, 2)]
+            for info in infos[1:]:
+                t_obs = {1: 0, 2: 2, 3: 4, 4: 6}[info.request_id] / 30
+                assert info.time_s == pytest.approx(t_obs + info.action_index / 30)
             np.testing.assert_allclose(infos[3].action[0], 2e-4, atol=1e-7)
             # With the server gone, ticks no longer wait for replies (the watchdog holds).
             server.kill()
@@ -454,8 +458,9 @@ def test_an_error_reply_makes_the_executor_ask_again_at_the_next_tick() -> None:
             trace = [
                 None if i.request_id is None else (i.request_id, i.action_index) for i in infos
             ]
-            # Request 1 (tick 0) fails; request 2 goes out at tick 1 and runs from tick 2.
-            assert trace == [None, None, (2, 0), (2, 1), (3, 0), (3, 1)]
+            # Request 1 (tick 0) fails; request 2 goes out at tick 1 and runs from tick 2 (its
+            # action 1, for tick 1 + 1).
+            assert trace == [None, None, (2, 1), (2, 2), (3, 1), (3, 2)]
             assert ex.stats.request_errors == 1 and client.stats.errors["no_frames"] == 1
             assert server.sessions[0]["acts"][:2] == [1, 2]
     finally:

@@ -347,3 +347,52 @@ def test_cli_registers_evidence_commands():
     assert args.preset == "smoke" and args.func.__name__ == "_cmd_run"
     args = build_parser().parse_args(["evidence", "report", "x"])
     assert args.func.__name__ == "_cmd_report"
+
+
+# -- the time estimate ---------------------------------------------------------------------------
+def test_estimate_extrapolates_measured_unit_costs(tmp_path):
+    from ht_service.evidence.estimate import estimate, unit_costs
+
+    out = tmp_path / "measured"
+    rows = [
+        {"stage": "demos", "episodes": 4, "steps": 1200, "wall_s": 12.0, "cpu_s": 6.0},
+        {"stage": "demos", "episodes": 1, "steps": 300, "wall_s": 6.0, "cpu_s": 3.0},
+        # per-epoch 0.01 s per sample, 3 s of start-up whatever the size
+        {"stage": "train", "n_train_samples": 100, "epoch_s": [1.0, 1.0], "wall_s": 5.0,
+         "cpu_s": 2.5},
+        {"stage": "train", "n_train_samples": 300, "epoch_s": [3.0, 3.0], "wall_s": 9.0,
+         "cpu_s": 4.5},
+        {"stage": "export", "wall_s": 4.0, "cpu_s": 2.0},
+        {"stage": "serve_start", "wall_s": 1.0},
+        {"stage": "eval_bundle", "wall_s": 20.0, "cpu_s": 10.0, "rollouts": 2},
+    ]  # fmt: skip
+    for r in rows:
+        append_jsonl(out / "timings.jsonl", {"name": "x", "ok": True, **r})
+    for _ in range(2):
+        append_jsonl(out / "rollouts.jsonl", {"task": "spatula", "wall_s": 5.0, "sim_time_s": 10})
+    u = unit_costs(out)
+    assert u["demo_startup_s"] == pytest.approx(4.0) and u["demo_s_per_episode"] == pytest.approx(2)
+    assert u["steps_per_episode"] == pytest.approx(300.0)
+    assert u["train_epoch_s_per_sample"] == pytest.approx(0.01)
+    assert u["train_overhead_s"] == pytest.approx(3.0) and u["rollout_s_per_sim_s"] == 0.5
+
+    target = Preset(
+        name="t", demos={"spatula": 4}, seeds=(0,), epochs=2, rollouts_per_seed=2,
+        duration_s=2.0, ablation_rollouts_per_seed=2, latencies_ms=(0, 100),
+    )  # fmt: skip
+    est = estimate(out, target, step_stride=1)
+    # demos: 2 start-ups + (6 train-visual + 4 t-SNE test-visual episodes) x 2 s
+    assert est["stages_s"]["demos"] == pytest.approx(2 * 4.0 + 10 * 2.0)
+    # 4 variants at 100 % (4 demos -> 960 samples) + scratch at 50 % (480) and 150 % (1440)
+    assert est["counts"]["models"] == 6
+    assert est["stages_s"]["train"] == pytest.approx(6 * 3.0 + 2 * 0.01 * (4 * 960 + 480 + 1440))
+    assert est["stages_s"]["export"] == pytest.approx(24.0)
+    n = est["counts"]["rollouts"]
+    assert est["stages_s"]["eval"] == pytest.approx(6 * 1.0 + n * 2.0 * 0.5, abs=0.1)
+    strided = estimate(out, target, step_stride=10)
+    assert strided["stages_s"]["train"] == pytest.approx(18 + 2 * 0.01 * 5760 / 10, abs=0.05)
+    cpu = estimate(out, target, step_stride=1, basis="cpu")
+    assert cpu["stages_s"]["export"] == pytest.approx(12.0)
+    assert cpu["unit_costs"]["rollout_s_per_sim_s"] == pytest.approx(0.5)  # 10 cpu s / 20 sim s
+    with pytest.raises(ValueError, match="basis"):
+        unit_costs(out, "gpu")

@@ -104,7 +104,6 @@ def unit_costs(out: str | Path, basis: str = "wall") -> dict[str, Any]:
         "serve_start_s": serve_start,
         "tsne_s": mean("tsne"),
         "rollout_s_per_sim_s": wall / sim if sim else 0.0,
-        "rollout_overhead_s": 0.3,
         "basis": basis,
         "mean_load1": float(np.mean(loads)) if loads else None,
         "n_timings": len(t),
@@ -156,7 +155,6 @@ def estimate(
     bundles = {k.run for k in keys}
     sim_s = sum(target.duration_s or TASK_LIMIT_S.get(k.task, 14.0) for k in keys)
     eval_s = len(bundles) * u["serve_start_s"] + sim_s * u["rollout_s_per_sim_s"]
-    eval_s += len(keys) * u["rollout_overhead_s"]
     export_s = len(items) * u["export_s"]
     tsne_s = len(pipe.tasks) * u["tsne_s"]
     stages = {

@@ -319,10 +319,18 @@ class Pipeline:
         if path.exists() and not replan:
             old = json.loads(path.read_text())
             if old.get("preset") != plan["preset"] or old.get("variants") != plan["variants"]:
+                changed = sorted(
+                    k
+                    for k in set(plan["preset"]) | set(old.get("preset") or {})
+                    if (old.get("preset") or {}).get(k) != plan["preset"].get(k)
+                )
+                if old.get("variants") != plan["variants"]:
+                    changed.append("variants")
                 raise ValueError(
-                    f"{self.out} holds a run of another plan (preset "
-                    f"{old.get('preset', {}).get('name')!r}, variants {old.get('variants')}): "
-                    "use another --out, or --replan to keep its finished items"
+                    f"{self.out} holds a run made with other settings (preset "
+                    f"{old.get('preset', {}).get('name')!r}; differs in {changed}): use another "
+                    "--out, or --replan to continue it with the new settings, keeping its "
+                    "finished items"
                 )
         plan["started"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         plan["command"] = " ".join(sys.argv)

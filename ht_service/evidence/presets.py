@@ -103,14 +103,14 @@ PRESETS: dict[str, Preset] = {
     "smoke": Preset(
         name="smoke",
         demos={"spatula": 3, "spoon": 3},
-        render=(48, 64),
+        render=(96, 128),  # as compact, so the smoke run measures compact's unit costs
         epochs=1,
         batch_size=32,
         byola_epochs=1,
         byola_window_stride=4,
         seeds=(0,),
         rollouts_per_seed=1,
-        duration_s=2.0,
+        duration_s=4.0,
         ablation_tasks=("spatula",),
         ablation_rollouts_per_seed=1,
         tsne_episodes_per_setting=1,

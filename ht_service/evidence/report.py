@@ -344,8 +344,33 @@ DIFFERENCES = """\
   the tiny model's 72/64-pixel preprocessing would discard anyway.
 - **Evaluation.** Rollouts run in simulated time (the simulation waits for each reply from the
   real server, so results do not depend on this machine's speed); the serving-latency ablation
-  adds latency in simulated time. The paper evaluated a few dozen real trials per method.
-"""
+  adds latency in simulated time. The paper's numbers are from trials on a real robot."""
+
+
+def _run_differences(plan: dict[str, Any]) -> list[str]:
+    """The differences that depend on this run's preset."""
+    pre = plan["preset"]
+    out = []
+    epochs = pre["epochs"] or ("the config's default" if pre["model_config"] == "tiny" else 100)
+    out.append(
+        f"- **This run's budget.** Model config `{pre['model_config']}`, at most {epochs} "
+        f"epoch(s), {len(pre['seeds'])} training seed(s), {pre['rollouts_per_seed']} rollout(s) "
+        "per seed and cell."
+    )
+    wanted, applied = pre.get("train_step_stride", 1), plan.get("train_step_stride_applied", 1)
+    if wanted > 1 and applied == 1:
+        out.append(
+            f"- **Training on every step.** The preset asks for every {wanted}th control step, "
+            "but `ht train` has no --step-stride option yet, so every step was used (slower, "
+            "same samples as the paper)."
+        )
+    if pre["duration_s"]:
+        out.append(
+            f"- **Short rollouts.** Episodes were cut at {pre['duration_s']} s (the tasks allow "
+            "14 s), too short for any policy to finish the task: success is 0 by construction."
+        )
+    out.append("")
+    return out
 
 
 def _timing_table(timings: list[dict[str, Any]], rollouts: list[dict[str, Any]]) -> list[list[Any]]:
@@ -626,7 +651,8 @@ def write_report(
 
     lines.append("## What differs from the paper and why")
     lines.append("")
-    lines.append(DIFFERENCES)
+    lines.append(DIFFERENCES.rstrip("\n"))
+    lines += _run_differences(plan)
 
     lines.append("## Raw data")
     lines.append("")
