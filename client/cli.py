@@ -77,9 +77,21 @@ def _add_rig_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera", default="none", help="none | opencv[:INDEX] | realsense[:SERIAL]")
     p.add_argument("--duration", type=float, default=None, help="seconds of control")
     p.add_argument(
+        "--mic-latency", type=float, default=None,
+        help="calibrated audio-vs-camera latency in seconds, written into recorded episodes "
+        "(training ends each audio window there); default: a replayed episode's, else 0",
+    )  # fmt: skip
+    p.add_argument(
         "--safety", type=Path, default=None,
         help="JSON file of SafetyConfig fields overriding the defaults (docs/client.md)",
     )  # fmt: skip
+
+
+def _mic_latency(args: argparse.Namespace, sensors: SensorSource) -> float:
+    """--mic-latency, else the sensors' own calibration (a replayed episode's), else 0."""
+    if args.mic_latency is not None:
+        return float(args.mic_latency)
+    return float(getattr(sensors, "mic_latency_s", 0.0) or 0.0)
 
 
 def _camera(spec: str, clock: Clock) -> SensorSource | None:
@@ -222,6 +234,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 task=args.task,
                 setting=args.setting,
                 control_rate_hz=rig.arm.control_rate_hz,
+                mic_latency_s=_mic_latency(args, s),
                 metadata={
                     "source": "ht-client run",
                     "arm": args.arm,
@@ -302,7 +315,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         task=args.task,
         setting=args.setting,
         control_rate_hz=rig.arm.control_rate_hz,
-        mic_latency_s=args.mic_latency,
+        mic_latency_s=_mic_latency(args, rig.sensors),
         metadata={
             "source": "ht-client record",
             "teleop": args.teleop,
@@ -385,7 +398,6 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--teleop", choices=("keyboard", "spacemouse"), required=True)
     rec.add_argument("--out", required=True, help="folder for the episode file")
     rec.add_argument("--name", default=None, help="file name (default: task + timestamp)")
-    rec.add_argument("--mic-latency", type=float, default=0.0, help="calibrated, seconds")
     rec.add_argument("--quiet", action="store_true")
     rec.set_defaults(func=cmd_record)
 

@@ -31,14 +31,16 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _episode(path: Path, seconds: float = 3.0) -> Path:
+def _episode(path: Path, seconds: float = 3.0, mic_latency_s: float = 0.0) -> Path:
     block = 1067
     n = int(seconds * RATE / block)
     audio = (np.arange(n * block * 4) % 4000).astype(np.uint16).reshape(-1, 4)
     jpeg = encode_jpeg(np.full((48, 64, 3), 80, np.uint8))
     with EpisodeWriter(
-        path, task="t", setting="train", audio_rate_hz=RATE, audio_channels=4, audio_dtype="uint16"
-    ) as w:
+        path, task="t", setting="train", audio_rate_hz=RATE, audio_channels=4,
+        audio_dtype="uint16", mic_latency_s=mic_latency_s,
+        metadata={"adc_bias": 2050.0, "adc_scale": 2300.0},
+    ) as w:  # fmt: skip
         for k in range(n):
             w.add_audio(audio[k * block : (k + 1) * block], k * block, k * block / RATE)
         for k in range(int(seconds * 30)):
@@ -49,7 +51,7 @@ def _episode(path: Path, seconds: float = 3.0) -> Path:
 
 
 def test_run_streams_replayed_sensors_executes_chunks_and_records(tmp_path: Path) -> None:
-    ep = _episode(tmp_path / "src.h5")
+    ep = _episode(tmp_path / "src.h5", mic_latency_s=0.04)
     server = ProtocolServer(_free_port()).start()
     out = tmp_path / "run.h5"
     try:
@@ -85,6 +87,10 @@ def test_run_streams_replayed_sensors_executes_chunks_and_records(tmp_path: Path
         np.testing.assert_allclose(executed[:, 0], ids * 1e-4, atol=2e-6)
         assert r.n_audio_samples > 0.8 * RATE and r.n_frames >= 25
         assert r.meta["metadata"]["source"] == "ht-client run"
+        # the replayed rig's calibration travels into the new recording (training uses both)
+        assert r.meta["mic_latency_s"] == 0.04
+        md = r.meta["metadata"]
+        assert (md["adc_bias"], md["adc_scale"]) == (2050.0, 2300.0)
         assert r.meta["metadata"]["safety"]["max_step_translation_m"] == 0.01
 
 

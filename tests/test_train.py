@@ -321,3 +321,17 @@ def test_training_images_equal_serving_preprocessing(episodes: Path) -> None:
             want = np.stack([preprocess(r.frame(int(i)), cfg.image) for i in idx[t]])
             assert b["images"][k].dtype == torch.float32
             np.testing.assert_array_equal(b["images"][k].numpy(), want)
+
+
+def test_a_frame_that_does_not_decode_names_the_episode_and_frame(tmp_path: Path) -> None:
+    import h5py
+
+    path = tmp_path / "bad.h5"
+    _gap_episode(path, {})
+    with h5py.File(path, "r+") as f:  # a middle frame: validation only decodes the ends
+        f["frames/jpeg"][40] = np.frombuffer(b"not a jpeg", np.uint8)
+    cfg = ModelConfig.tiny("vision_only")
+    e = load_episode_data(path, cfg, None)
+    ds = StepDataset([e], cfg, compute_normalization([e], TCFG, None), TCFG)
+    with pytest.raises(ValueError, match=r"bad\.h5: frame 40 does not decode"):
+        ds.batch(np.array([40]))

@@ -29,6 +29,12 @@ class EpisodeReplay(SensorSource):
         self.audio_channels = int(meta["audio_channels"])
         self.audio_dtype = str(meta["audio_dtype"])
         self.camera_rate_hz = float(meta["camera_rate_hz"])
+        # the recording rig's calibration, carried into what is recorded from this replay
+        self.mic_latency_s = float(meta["mic_latency_s"])
+        md = meta.get("metadata") or {}
+        for key in ("adc_bias", "adc_scale"):
+            if isinstance(md.get(key), (int, float)):
+                setattr(self, key, float(md[key]))
         firsts = []
         if self.reader.n_audio_samples:
             firsts.append(self.reader.time_of_sample(0))

@@ -356,7 +356,11 @@ class StepDataset:
         e = self.episodes[ei]
         img = e.frames[fi]
         if img is None:
-            img = resize_short(decode_jpeg(e.jpegs[fi]), self.cfg.image.resize_short)
+            try:
+                rgb = decode_jpeg(e.jpegs[fi])
+            except ValueError as exc:  # validation decodes only the first and last frames
+                raise ValueError(f"{e.path}: frame {fi} does not decode: {exc}") from None
+            img = resize_short(rgb, self.cfg.image.resize_short)
             if self._cache_bytes + img.nbytes <= self.tcfg.frame_cache_bytes:
                 e.frames[fi] = img
                 self._cache_bytes += img.nbytes
