@@ -200,6 +200,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         camera_rate_hz=float(s.camera_rate_hz),
         token=token,
         robot_id=args.robot_id,
+        mic_latency_s=_mic_latency(args, s),
     ).start()
     writer = None
     code = 0

@@ -129,6 +129,7 @@ class StreamClient:
         history_margin_s: float = 0.5,
         keepalive_s: float = 1.0,
         max_message_bytes: int = 4 * 1024 * 1024,
+        mic_latency_s: float = 0.0,
     ) -> None:
         if not url.startswith(("ws://", "wss://")):
             raise ValueError(f"url must start with ws:// or wss://, got {url!r}")
@@ -140,6 +141,8 @@ class StreamClient:
             raise ValueError(f"audio_rate_hz must be 8000..192000, got {audio_rate_hz}")
         if not 0 < float(camera_rate_hz) <= 240:
             raise ValueError(f"camera_rate_hz must be in (0, 240], got {camera_rate_hz}")
+        if not 0.0 <= float(mic_latency_s) <= 1.0:
+            raise ValueError(f"mic_latency_s must be in 0..1 s, got {mic_latency_s}")
         if channel_mask is not None and len(channel_mask) != int(audio_channels):
             raise ValueError(
                 f"channel_mask must have {audio_channels} entries, got {len(channel_mask)}"
@@ -156,6 +159,8 @@ class StreamClient:
         self.audio_channels = int(audio_channels)
         self.audio_dtype = audio_dtype
         self.camera_rate_hz = float(camera_rate_hz)
+        # the calibration: the server ends each audio window at frame time + this, as training
+        self.mic_latency_s = float(mic_latency_s)
         self.channel_mask = None if channel_mask is None else [bool(m) for m in channel_mask]
         self.robot_id = robot_id
         self.backoff_initial_s = float(backoff_initial_s)
@@ -422,6 +427,7 @@ class StreamClient:
             "audio_dtype": self.audio_dtype,
             "camera_rate_hz": self.camera_rate_hz,
             "mode": "request",
+            "mic_latency_s": self.mic_latency_s,
         }
         if self.channel_mask is not None:
             msg["channel_mask"] = self.channel_mask

@@ -81,6 +81,7 @@ class NativeStream:
         channels: int,
         rate: int,
         channel_mask: list[bool] | None = None,
+        history: int = 0,
     ) -> None: ...
     def push(
         self,
@@ -88,10 +89,14 @@ class NativeStream:
         first_sample_index: int | None = None,
         capture_time: float | None = None,
     ) -> None: ...
-    def window(self) -> tuple[npt.NDArray[np.float32], int, float, int]:
+    def window(
+        self, end_sample: int | None = None
+    ) -> tuple[npt.NDArray[np.float32], int, float, int]:
         """(spectrogram (1, T, F), end_sample, real_fraction, gap_samples)."""
     @property
     def next_sample_index(self) -> int: ...
+    @property
+    def earliest_end_sample(self) -> int: ...
     @property
     def total_gap_samples(self) -> int: ...
     @property

@@ -149,7 +149,7 @@ def _real_inputs(
                 images.append(np.stack([preprocess(r.frame(int(i)), cfg.image) for i in row]))
             if cfg.has_audio:
                 ends = np.array([audio_end_row(r, float(r.frame_times_s[c])) for c in cur])
-                audio = r.audio_for_frontend(fc) if hasattr(r, "audio_for_frontend") else r.audio
+                audio = r.audio_for_frontend(fc)
                 specs.append(spectrogram_batch(audio, r.meta["audio_rate_hz"], fc, ends))
         if len(images) >= n:
             break

@@ -548,8 +548,14 @@ class StreamingFrontend:
         rate: int,
         dtype: str | np.dtype = "int16",
         channel_mask: Sequence[bool] | None = None,
+        history_s: float = 0.5,
     ) -> None:
         self.config = _check_config(config)
+        if isinstance(history_s, bool) or not isinstance(history_s, numbers.Real):
+            raise TypeError(f"history_s={history_s!r}: expected seconds (float)")
+        if not (math.isfinite(history_s) and 0.0 <= history_s <= 60.0):
+            raise ValueError(f"history_s={history_s!r}: must be in 0..60 seconds")
+        self.history_s = float(history_s)
         if isinstance(channels, bool) or not isinstance(channels, numbers.Integral):
             raise TypeError(f"channels={channels!r}: expected a positive int")
         if channels <= 0:
@@ -565,7 +571,11 @@ class StreamingFrontend:
         self.dtype = dt
         self.channel_mask = _check_mask(channel_mask, self.channels)
         self._stream = _native.NativeStream(
-            self.config._compiled, self.channels, self.rate, self.channel_mask
+            self.config._compiled,
+            self.channels,
+            self.rate,
+            self.channel_mask,
+            math.ceil(self.history_s * self.config.model_rate_hz),
         )
 
     def push(
@@ -603,10 +613,30 @@ class StreamingFrontend:
                 raise ValueError(f"capture_time={capture_time!r}: must be finite")
         self._stream.push(arr, idx, t)
 
-    def window(self) -> AudioWindow:
-        """The spectrogram of the window ending at everything pushed so far."""
-        spec, end, real, gap = self._stream.window()
+    def window(self, end_sample: int | None = None) -> AudioWindow:
+        """The spectrogram of the window ending at capture index `end_sample` (exclusive;
+        default: everything pushed so far).
+
+        An earlier end serves a server that must end the window at a frame's capture time
+        while newer audio has already arrived; it equals `spectrogram_batch` at that end (and a
+        stream pushed only up to it). It must lie in `earliest_end_sample..next_sample_index`
+        (at least `history_s` back is retained), else ValueError.
+        """
+        if end_sample is None:
+            spec, end, real, gap = self._stream.window()
+        else:
+            if isinstance(end_sample, bool) or not isinstance(end_sample, numbers.Integral):
+                raise TypeError(f"end_sample={end_sample!r}: expected an int")
+            try:
+                spec, end, real, gap = self._stream.window(int(end_sample))
+            except OverflowError:
+                raise ValueError(f"end_sample={end_sample}: out of range") from None
         return AudioWindow(spec, int(end), float(real), int(gap))
+
+    @property
+    def earliest_end_sample(self) -> int:
+        """The earliest end `window(end_sample=...)` accepts now (retained history)."""
+        return int(self._stream.earliest_end_sample)
 
     @property
     def next_sample_index(self) -> int:

@@ -163,9 +163,7 @@ def _score_reader(
             raise ValueError("episode has no audio but the bundle needs it")
         # the audio training computed features from (gaps read as the streaming zero fill)
         fc = policy.frontend_config
-        audio = (
-            reader.audio_for_frontend(fc) if hasattr(reader, "audio_for_frontend") else reader.audio
-        )
+        audio = reader.audio_for_frontend(fc)
     emb_cache: dict[int, np.ndarray] = {}
     actions = np.asarray(reader.actions, dtype=np.float64)
     horizon = policy.horizon

@@ -257,9 +257,29 @@ def test_hello_audio_frames_and_a_chunk() -> None:
             and hello["robot_id"] == "panda-1"
             and "token" not in hello
         )
+        assert hello["mic_latency_s"] == 0.0  # the default calibration
         assert s["audio"] == [(0, 1067, 0.0)] and s["frames"] == [0.01] and s["acts"] == [rid]
     finally:
         server.kill()
+
+
+def test_hello_carries_the_mic_latency_calibration() -> None:
+    server = ProtocolServer(_free_port()).start()
+    try:
+        with _client(server.port, mic_latency_s=0.025) as client:
+            assert client.wait_connected(5)
+        assert server.sessions[0]["hello"]["mic_latency_s"] == 0.025
+    finally:
+        server.kill()
+    with pytest.raises(ValueError, match="mic_latency_s"):
+        StreamClient(
+            "ws://127.0.0.1:1",
+            audio_rate_hz=RATE,
+            audio_channels=4,
+            audio_dtype="uint16",
+            camera_rate_hz=30.0,
+            mic_latency_s=-0.1,
+        )
 
 
 def test_large_audio_blocks_are_split_to_the_servers_limit() -> None:

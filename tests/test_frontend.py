@@ -348,6 +348,59 @@ def test_stream_equals_batch_at_every_tick(cfg: FrontendConfig) -> None:
     np.testing.assert_array_equal(fe.spectrogram_batch(x, 32000, cfg, ends, threads=1), batch)
 
 
+@pytest.mark.parametrize("cfg", [PAPER, AVID], ids=lambda c: c.name)
+def test_window_at_an_earlier_end_equals_batch(cfg: FrontendConfig) -> None:
+    """A server ends the window at a frame's capture time although newer audio has arrived."""
+    # long enough that the stream has dropped its oldest samples
+    x = (RNG.standard_normal((420000, 4)) * 2000).astype(np.int16)
+    x[410000:411000] *= 8
+    st = StreamingFrontend(cfg, channels=4, rate=32000, dtype="int16", history_s=0.5)
+    pos = 0
+    while pos < len(x):
+        size = min(1067, len(x) - pos)
+        st.push(x[pos : pos + size], first_sample_index=pos, capture_time=pos / 32000)
+        pos += size
+    earliest = st.earliest_end_sample
+    assert 0 < earliest <= pos - 16000  # at least history_s = 0.5 s retained
+    ends = [pos, pos - 1, pos - 1067, pos - 9000, earliest + 1, earliest]
+    batch = fe.spectrogram_batch(x, 32000, cfg, ends)
+    newest = st.window()
+    for e, b in zip(ends, batch, strict=True):
+        w = st.window(end_sample=e)
+        assert w.end_sample == e
+        assert w.real_fraction == 1.0
+        np.testing.assert_array_equal(w.spectrogram, b)
+    # An earlier window differs from the newest one (the test would pass vacuously otherwise).
+    assert np.abs(st.window(end_sample=pos - 9000).spectrogram - newest.spectrogram).max() > 1.0
+    # Reading an earlier window leaves the stream's current window unchanged.
+    np.testing.assert_array_equal(st.window().spectrogram, newest.spectrogram)
+    with pytest.raises(ValueError, match=f"end_sample={earliest - 1}"):
+        st.window(end_sample=earliest - 1)
+    with pytest.raises(ValueError, match=f"end_sample={pos + 1}"):
+        st.window(end_sample=pos + 1)
+    with pytest.raises(ValueError, match="end_sample=-5"):
+        st.window(end_sample=-5)
+    with pytest.raises(TypeError, match=r"end_sample=1\.5"):
+        st.window(end_sample=1.5)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="history_s=-1"):
+        StreamingFrontend(cfg, channels=4, rate=32000, history_s=-1)
+
+
+def test_window_at_an_earlier_end_counts_gaps() -> None:
+    st = StreamingFrontend(PAPER, channels=1, rate=16000, dtype="float32", history_s=1.0)
+    y = (RNG.standard_normal(60000) * 0.1).astype(np.float32)
+    st.push(y[:40000], first_sample_index=0)
+    st.push(y[40000:], first_sample_index=43000)  # a 3000-sample gap
+    w = st.window(end_sample=42000)  # ends inside the gap (its last frame ends at 41984)
+    ref = StreamingFrontend(PAPER, channels=1, rate=16000, dtype="float32")
+    ref.push(y[:40000], first_sample_index=0)
+    ref.push(np.zeros(1, np.float32), first_sample_index=41999)
+    r = ref.window()
+    assert (w.end_sample, w.gap_samples) == (42000, r.gap_samples) == (42000, 1984)
+    assert w.real_fraction == pytest.approx(r.real_fraction)
+    np.testing.assert_array_equal(w.spectrogram, r.spectrogram)
+
+
 def test_real_fraction_and_gap_accounting() -> None:
     st = StreamingFrontend(PAPER, channels=1, rate=16000, dtype="float32")
     w0 = st.window()

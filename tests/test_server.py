@@ -177,6 +177,151 @@ def test_streamed_equals_act_equals_torch(server, bundle, episodes):
     np.testing.assert_allclose(again["actions"], chunk["actions"], atol=1e-6, rtol=0)
 
 
+def _clean_episode(folder: Path, mic_latency_s: float) -> Path:
+    # no timestamp jitter: the server's online clock fit then equals the file's fit exactly, so
+    # the window ends can be compared sample for sample
+    return write_synthetic_dataset(
+        folder, 1, seed=11, mic_latency_s=mic_latency_s, timing_jitter_s=0.0
+    )[0]
+
+
+@pytest.fixture(scope="module")
+def latency_episode(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An episode whose audio lags the camera by 40 ms (the client's calibrated mic latency)."""
+    return _clean_episode(tmp_path_factory.mktemp("lat"), 0.04)
+
+
+@pytest.fixture(scope="module")
+def clean_episode(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return _clean_episode(tmp_path_factory.mktemp("clean"), 0.0)
+
+
+def _training_sample(reader: EpisodeReader, step: int) -> tuple[float, list[int], int]:
+    """The observation training builds for ``step`` (ht_service.policy.dataset): its time, the
+    frames at the offsets and the audio window's end row (frame time + mic latency)."""
+    from ht_service.policy.dataset import audio_window_ends, frame_indices_for_steps
+
+    t = reader.step_times_s[step : step + 1]
+    cur, idx = frame_indices_for_steps(reader.frame_times_s, t, [-45, -30, -15, 0], 30.0)
+    end = int(audio_window_ends(reader, cur)[0])
+    return float(t[0]), [int(i) for i in idx[0]], end
+
+
+@pytest.mark.parametrize("which", ["extra_audio", "mic_latency"])
+def test_stream_and_act_end_the_audio_window_where_training_does(
+    server, bundle, clean_episode, latency_episode, which
+):
+    """Audio received after the frame (queueing, a late act) must not move the window's end,
+    and the mic latency must: stream, /v1/act and training agree on the window."""
+    path = clean_episode if which == "extra_audio" else latency_episode
+    reader = EpisodeReader(path)
+    lat = float(reader.meta["mic_latency_s"])
+    assert lat == (0.0 if which == "extra_audio" else 0.04)
+    first = reader.first_sample_counter
+    steps = [30, 41, 52]
+    samples = [_training_sample(reader, s) for s in steps]
+    refs = [_torch_actions(bundle, reader, idx, end) for _, idx, end in samples]
+    t_last = samples[-1][0]
+
+    async def stream() -> list[dict]:
+        async with websockets.connect(_ws_url(server)) as ws:
+            await ws.send(_hello(mic_latency_s=lat))
+            welcome = wire.unpack(await ws.recv())
+            assert welcome["camera_rate_hz"] == 30.0 and welcome["mic_latency_s"] == lat
+            # everything up to 0.25 s past the last observation has arrived before the acts
+            for msg in episode_messages(reader, t_last + 0.25):
+                await ws.send(wire.pack(msg))
+            out = []
+            for k, (t, _, _) in enumerate(samples):
+                await ws.send(wire.pack({"type": "act", "request_id": k, "observation_time": t}))
+                out.append(wire.unpack(await asyncio.wait_for(ws.recv(), 20)))
+            await ws.send(wire.pack({"type": "bye"}))
+            await _expect_close(ws)
+            return out
+
+    chunks = asyncio.run(stream())
+    newest = first + reader.sample_at_time(t_last + 0.25)
+    for chunk, (_t, idx, end), ref in zip(chunks, samples, refs, strict=True):
+        assert chunk["type"] == "chunk", chunk
+        assert chunk["frame_times"] == [float(reader.frame_times_s[i]) for i in idx]
+        assert chunk["audio_end_sample"] == chunk["audio_wanted_end_sample"] == first + end
+        assert newest - chunk["audio_end_sample"] > 6000  # newer audio was there, and unused
+        t_end = reader.time_of_sample(end)
+        assert chunk["audio_end_time"] == pytest.approx(t_end, abs=1e-6)
+        np.testing.assert_allclose(chunk["actions"], ref, atol=1e-4, rtol=0)
+
+    # /v1/act: the audio up to the frame's capture time + mic latency, or a longer buffer cut
+    # there with audio_end_sample
+    t, idx, end = samples[1]
+    extra = reader.sample_at_time(t + 0.3)
+    for audio, cut in ((reader.audio[:end], None), (reader.audio[:extra], end)):
+        body = {"audio": audio, "audio_rate_hz": 32000, "frames": [reader.jpeg(i) for i in idx]}
+        if cut is not None:
+            body["audio_end_sample"] = cut
+        r = httpx.post(server + "/v1/act", content=wire.pack(body), headers=MSGPACK)
+        assert r.status_code == 200, r.text
+        reply = wire.unpack(r.content)
+        assert reply["audio_end_sample"] == end
+        np.testing.assert_allclose(reply["actions"], refs[1], atol=1e-4, rtol=0)
+    # the windows differ (the tiny random model hardly reacts to audio, so the actions alone
+    # would not tell a wrong window apart)
+    fc = FrontendConfig.from_dict(json.loads((bundle[3] / "manifest.json").read_text())["frontend"])
+    right = spectrogram(reader.audio[:end], 32000, fc)
+    assert np.abs(spectrogram(reader.audio[:extra], 32000, fc) - right).max() > 1.0
+    body["audio_end_sample"] = extra + 1
+    r = httpx.post(server + "/v1/act", content=wire.pack(body), headers=MSGPACK)
+    assert r.status_code == 422 and "audio_end_sample" in r.text
+
+
+def test_stream_waits_briefly_for_the_latency_audio_then_clamps(server, bundle, latency_episode):
+    """An act sent right after its frame: the window's audio (frame time + latency) is still on
+    its way; the server waits for it (bounded), and past the deadline clamps and says so."""
+    reader = EpisodeReader(latency_episode)
+    first = reader.first_sample_counter
+    t, idx, end = _training_sample(reader, 45)
+    ref = _torch_actions(bundle, reader, idx, end)
+    t_frame = float(reader.frame_times_s[idx[-1]])
+    msgs = episode_messages(reader, t_frame)  # audio only up to the frame's capture time
+    later = episode_messages(reader, t_frame + 0.2, t_start=t_frame + 1e-9)
+    later = [m for m in later if m["type"] == "audio"]
+
+    async def stream() -> tuple[dict, dict]:
+        async with websockets.connect(_ws_url(server)) as ws:
+            await ws.send(_hello(mic_latency_s=0.04))
+            await ws.recv()
+            for msg in msgs:
+                await ws.send(wire.pack(msg))
+            await ws.send(wire.pack({"type": "act", "request_id": 1, "observation_time": t}))
+            for msg in later:  # arrives within the wait
+                await ws.send(wire.pack(msg))
+            waited = wire.unpack(await asyncio.wait_for(ws.recv(), 20))
+            t_future = t + 5.0  # a frame time whose audio never comes
+            await ws.send(
+                wire.pack(
+                    {
+                        "type": "frame",
+                        "capture_time": t_future,
+                        "jpeg": reader.jpeg(idx[-1]),
+                    }
+                )
+            )
+            await ws.send(wire.pack({"type": "act", "request_id": 2, "observation_time": t_future}))
+            clamped = wire.unpack(await asyncio.wait_for(ws.recv(), 20))
+            await ws.send(wire.pack({"type": "bye"}))
+            await _expect_close(ws)
+            return waited, clamped
+
+    waited, clamped = asyncio.run(stream())
+    assert waited["type"] == "chunk", waited
+    assert waited["audio_end_sample"] == waited["audio_wanted_end_sample"] == first + end
+    np.testing.assert_allclose(waited["actions"], ref, atol=1e-4, rtol=0)
+    assert clamped["type"] == "chunk", clamped
+    newest = int(later[-1]["first_sample_index"]) + len(later[-1]["pcm"]) // 8
+    assert clamped["audio_end_sample"] == newest
+    assert clamped["audio_wanted_end_sample"] > newest + 32000 * 4
+    assert clamped["timings"]["audio_wait_ms"] >= 100.0  # waited for HT_AUDIO_WAIT_S (0.15 s)
+
+
 def test_tick_mode_chunks_follow_the_audio_clock(server, episodes):
     reader = EpisodeReader(episodes[1])
     t_end = float(reader.step_times_s[40])

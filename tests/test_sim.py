@@ -324,3 +324,57 @@ def test_the_policy_frontend_hears_the_contact(spatula):
     spec = frontend.spectrogram_batch(audio, RATE, cfg, ends)
     tail = spec[:, 0, -20:, :].mean(axis=(1, 2))  # the last ~0.2 s of each window
     assert tail[0] - tail[1] > 10.0, tail
+
+
+def test_recorded_actions_are_what_the_safety_layer_executed(tmp_path, monkeypatch):
+    """An expert request the safety layer clamps is recorded as the delta the arm was commanded
+    (the safety step's target.delta_ee), not the request, as client.runner.run_teleop does."""
+    import client.sim.expert as expert_mod
+    import client.sim.runner as runner_mod
+    from ht_service.episodes import EpisodeReader
+
+    requested: list[np.ndarray] = []
+    executed: list[np.ndarray | None] = []
+    real_make, real_safety = expert_mod.make_expert, runner_mod.make_safety
+
+    def greedy_expert(task, height_error_m=0.0):
+        ex = real_make(task, height_error_m)
+        act = ex.act
+
+        def act_big() -> np.ndarray:
+            a = np.asarray(act(), dtype=np.float64) * 10.0  # beyond the 1 cm per-step clamp
+            requested.append(a)
+            return a
+
+        ex.act = act_big
+        return ex
+
+    def watched_safety(task):
+        safety = real_safety(task)
+        step = safety.step
+
+        def step_and_log(delta, now_s=None):
+            out = step(delta, now_s)
+            executed.append(None if out.target is None else np.array(out.target.delta_ee))
+            return out
+
+        safety.step = step_and_log
+        return safety
+
+    monkeypatch.setattr(expert_mod, "make_expert", greedy_expert)
+    monkeypatch.setattr(runner_mod, "make_safety", watched_safety)
+    task = make_task("spoon", render_size=(48, 64))
+    try:
+        r = run_expert_episode(task, 5, out_path=tmp_path / "ep.h5", tail_s=0.1)
+    finally:
+        task.close()
+    rec = EpisodeReader(r.path)
+    got = np.asarray(rec.actions, dtype=np.float64)
+    assert len(requested) == len(executed) == got.shape[0] == r.steps
+    assert all(e is not None for e in executed)  # nothing refused in this episode
+    np.testing.assert_allclose(got, np.stack(executed), atol=1e-7)  # float32 in the file
+    req = np.stack(requested)
+    clamped = np.linalg.norm(req[:, :3], axis=1) > 0.01 + 1e-9
+    assert clamped.sum() >= 5  # the test exercises the clamp
+    assert np.abs(got[clamped] - req[clamped]).max() > 1e-3
+    assert np.linalg.norm(got[:, :3], axis=1).max() <= 0.01 + 1e-6  # the arm's motion limit

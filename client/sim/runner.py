@@ -110,9 +110,12 @@ def run_expert_episode(
             t = steps * dt
             state = task.arm.state()
             action = expert.act()
-            safety.step(action)
+            step = safety.step(action)
             if writer is not None:
-                writer.add_step(t, state.ee_pose, action=action, q=state.q)
+                # the label is what the arm executed: the safety layer may have clamped the
+                # expert's request (None when it refused the step), as client.runner.run_teleop
+                executed = None if step.target is None else step.target.delta_ee
+                writer.add_step(t, state.ee_pose, action=executed, q=state.q)
             steps += 1
             task.clock.sleep_until(steps * dt)
             _drain(task, writer)

@@ -100,13 +100,26 @@ def _parse_msgpack(body: bytes, limit: int, max_pixels: int, n_frames: int) -> d
             raise InputError("channel_mask", "given without audio")
         mask = check_channel_mask(msg.get("channel_mask"), channels)
     return {
-        "samples": samples,
+        "samples": _cut_audio(samples, msg),
         "rate": rate,
         "frames": frames,
         "channel_mask": mask,
         "observation_time": opt_float(msg, "observation_time"),
         "request_id": check_request_id(msg.get("request_id")),
     }
+
+
+def _cut_audio(samples: np.ndarray | None, meta: dict[str, Any]) -> np.ndarray | None:
+    """Apply the optional ``audio_end_sample``: the window ends there (exclusive) in the sent
+    audio instead of at its last sample, so a client may send audio captured after the frame
+    and still get the window training uses (ending at the frame's capture time + mic latency)."""
+    if meta.get("audio_end_sample") is None:
+        return samples
+    if samples is None:
+        raise InputError("audio_end_sample", "given without audio")
+    n = int(samples.shape[0])
+    end = req_int(meta, "audio_end_sample", 1, max(1, n))
+    return samples[:end]
 
 
 async def _parse_multipart(
@@ -163,7 +176,7 @@ async def _parse_multipart(
             frames.append(check_image(data, max_pixels, f"frame{i}"))
     mask = check_channel_mask(meta.get("channel_mask"), channels)
     return {
-        "samples": samples,
+        "samples": _cut_audio(samples, meta),
         "rate": rate,
         "frames": frames,
         "channel_mask": mask,
@@ -253,6 +266,10 @@ def install_act(app: FastAPI, state: Any, auth: Any) -> None:
             "h": policy.default_h,
             "control_dt_s": 1.0 / policy.control_rate_hz,
             "audio_real_fraction": float(out.audio_real_fraction),
+            # where the window ended in the sent audio (exclusive; null without audio)
+            "audio_end_sample": (
+                None if parsed["samples"] is None else int(parsed["samples"].shape[0])
+            ),
             "timings": timings,
         }
         if _wants_msgpack(request.headers.get("accept", ""), media):

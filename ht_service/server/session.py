@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from ht_service.runtime import BundlePolicy, select_frame_indices
+from ht_service.runtime import BundlePolicy, frame_indices
 from ht_service.server.inputs import InputError, check_image, decode_image
 
 __all__ = ["FrameEntry", "Hello", "StreamSession", "TickResult"]
@@ -34,6 +34,7 @@ class Hello:
     h: int
     channel_mask: list[bool] | None
     robot_id: str | None
+    mic_latency_s: float = 0.0  # the client's calibration: sound at t is captured at t + this
 
 
 @dataclass(eq=False)
@@ -55,12 +56,17 @@ class TickResult:
     audio_real_fraction: float
     frame_times: list[float]
     timings: dict[str, float]
+    # where training ends the window for this observation; differs from audio_end_sample only
+    # when that audio had not arrived (or was no longer retained) and the end was clamped
+    audio_wanted_end_sample: int | None = None
 
 
 class StreamSession:
     """One WebSocket session's model-side state (see docs/protocol.md §5)."""
 
-    def __init__(self, policy: BundlePolicy, hello: Hello, max_pixels: int) -> None:
+    def __init__(
+        self, policy: BundlePolicy, hello: Hello, max_pixels: int, audio_history_s: float = 0.5
+    ) -> None:
         self.id = f"s{next(_session_ids)}-{int(time.time() * 1000) % 100000:05d}"
         self.policy = policy
         self.hello = hello
@@ -85,6 +91,8 @@ class StreamSession:
                 channel_mask=(
                     None if hello.channel_mask is None else np.asarray(hello.channel_mask, bool)
                 ),
+                # windows end at a frame's time + mic latency, behind the newest audio
+                history_s=audio_history_s,
             )
         self.next_sample: int | None = None
         self.audio_blocks = 0
@@ -178,6 +186,31 @@ class StreamSession:
         self.next_tick = k_due + 1
         return k_due, self.tick_t0 + k_due * period
 
+    def _select(self, frames: list[FrameEntry], observation_time: float) -> tuple[int, list[int]]:
+        """(cur, one frame index per offset), as training selects them."""
+        # offsets are frames at the bundle's frame rate (as in training), not the camera's
+        cur, idx = frame_indices(
+            [f.t for f in frames],
+            [observation_time],
+            self.policy.frame_offsets,
+            self.policy.camera_rate_hz,
+        )
+        return int(cur[0]), [int(i) for i in idx[0]]
+
+    def wanted_audio_end(self, observation_time: float) -> int | None:
+        """Capture index (exclusive) where training ends the audio window for this observation:
+        ``sample_at_time(t_cur + mic_latency_s)`` on the fitted capture clock, with ``t_cur``
+        the capture time of the observation's current frame. None for a vision-only bundle or
+        before the first frame / audio block."""
+        if self.frontend is None:
+            return None
+        with self._lock:
+            if not self.frames or self.audio_blocks == 0:
+                return None
+            frames = list(self.frames)
+            cur, _ = self._select(frames, observation_time)
+            return self.frontend.sample_at_time(frames[cur].t + self.hello.mic_latency_s)
+
     # -- model work (worker threads) -------------------------------------------------------
 
     def _claim(self, entries: list[FrameEntry]) -> list[FrameEntry]:
@@ -235,27 +268,33 @@ class StreamSession:
         t_start = time.perf_counter()
         with self._lock:
             frames = list(self.frames)
-        times = [f.t for f in frames]
-        # offsets are frames at the bundle's frame rate (as in training), not the camera's
-        idx = select_frame_indices(
-            times, observation_time, self.policy.frame_offsets, self.policy.camera_rate_hz
-        )
+        cur, idx = self._select(frames, observation_time)
         chosen = [frames[i] for i in idx]
         unique = list({id(f): f for f in chosen}.values())
         t0 = time.perf_counter()
         audio_emb = None
-        end_sample = None
+        end_sample = wanted = None
+        audio_end_time = None
         real_fraction = 1.0
         t1 = t2 = t0
-        with self._lock:
-            window = self.frontend.window() if self.frontend is not None else None
-            newest_time, newest_sample = self.audio_end_time, self.next_sample
+        window = None
+        if self.frontend is not None:
+            with self._lock:
+                # the window ends where training ends it: the current frame's capture time plus
+                # the mic latency, on the fitted capture clock (not at the newest audio, which
+                # moves with queueing); clamped to the audio held, and reported as such
+                wanted = self.frontend.sample_at_time(frames[cur].t + self.hello.mic_latency_s)
+                end_sample = min(
+                    max(wanted, self.frontend.earliest_end_sample),
+                    self.frontend.next_sample_index,
+                )
+                window = self.frontend.window(end_sample=end_sample)
+                audio_end_time = self.frontend.time_of_sample(end_sample)
         if window is not None:
             t1 = time.perf_counter()
             spec = np.asarray(window.spectrogram, dtype=np.float32)
             audio_emb = self.policy.embed_audio(spec[None])
             t2 = time.perf_counter()
-            end_sample = int(window.end_sample)
             real_fraction = float(window.real_fraction)
         mine = self._claim(unique)
         mine_ids = {id(f) for f in mine}
@@ -281,10 +320,6 @@ class StreamSession:
             "frames_encoded": float(len(mine)),
             "frames_cached": float(cached),
         }
-        audio_end_time = newest_time
-        if end_sample is not None and newest_sample is not None and newest_time is not None:
-            # the window ends at end_sample; map it to capture time from the newest block
-            audio_end_time = newest_time - (newest_sample - end_sample) / self.hello.rate_hz
         return TickResult(
             actions=actions,
             audio_end_sample=end_sample,
@@ -292,4 +327,5 @@ class StreamSession:
             audio_real_fraction=real_fraction,
             frame_times=[f.t for f in chosen],
             timings=timings,
+            audio_wanted_end_sample=wanted,
         )

@@ -62,6 +62,8 @@ class Settings:
     ort_threads: int | None = None  # HT_ORT_THREADS: intra-op threads (None: CPUs / workers)
     hello_timeout_s: float = 10.0  # HT_HELLO_TIMEOUT_S
     session_idle_s: float = 60.0  # HT_SESSION_IDLE_S
+    audio_wait_s: float = 0.15  # HT_AUDIO_WAIT_S: how long a chunk waits for its window's audio
+    audio_history_s: float = 0.5  # HT_AUDIO_HISTORY_S: audio kept behind the newest sample
     data_root: Path | None = None  # HT_DATA_ROOT: where scoring requests may name episodes
     max_jobs: int = 32  # HT_MAX_JOBS: finished scoring jobs kept in memory
     score_batch: int = 16  # HT_SCORE_BATCH: steps per batched forward in scoring
@@ -105,6 +107,8 @@ class Settings:
         floats = {
             "hello_timeout_s": ("HT_HELLO_TIMEOUT_S", 0.01, 3600.0),
             "session_idle_s": ("HT_SESSION_IDLE_S", 0.01, 86400.0),
+            "audio_wait_s": ("HT_AUDIO_WAIT_S", 0.0, 10.0),
+            "audio_history_s": ("HT_AUDIO_HISTORY_S", 0.0, 60.0),
             "debug_infer_delay_s": ("HT_DEBUG_INFER_DELAY_S", 0.0, 60.0),
         }
         for attr, (name, lo, hi) in floats.items():

@@ -90,7 +90,10 @@ def parse_hello(msg: dict[str, Any], policy_default_h: int, horizon: int) -> Hel
     robot_id = msg.get("robot_id")
     if robot_id is not None and (not isinstance(robot_id, str) or len(robot_id) > 128):
         raise InputError("robot_id", "must be a string of at most 128 characters")
-    return Hello(channels, rate, dtype, camera, mode, h, mask, robot_id)
+    latency = 0.0
+    if msg.get("mic_latency_s") is not None:
+        latency = req_float(msg, "mic_latency_s", 0.0, 1.0)
+    return Hello(channels, rate, dtype, camera, mode, h, mask, robot_id, latency)
 
 
 class StreamHandler:
@@ -107,6 +110,7 @@ class StreamHandler:
         self._encoding: asyncio.Task[None] | None = None
         self._skipped_ticks = 0
         self._counted = False
+        self._audio_arrived = asyncio.Event()  # set by each audio block (see _wait_for_audio)
 
     # -- entry point ---------------------------------------------------------------------
 
@@ -221,9 +225,15 @@ class StreamHandler:
             hello = parse_hello(msg, policy.default_h, policy.horizon)
         except InputError as exc:
             raise _input_close(exc) from None
-        self.session = StreamSession(policy, hello, self.settings.max_frame_pixels)
+        self.session = StreamSession(
+            policy,
+            hello,
+            self.settings.max_frame_pixels,
+            audio_history_s=self.settings.audio_history_s,
+        )
         log.info(
-            "session %s opened (robot %s, %d ch %d Hz %s, camera %.1f Hz, mode %s)",
+            "session %s opened (robot %s, %d ch %d Hz %s, camera %.1f Hz, mode %s, "
+            "mic latency %.4f s)",
             self.session.id,
             hello.robot_id,
             hello.channels,
@@ -231,6 +241,7 @@ class StreamHandler:
             hello.dtype,
             hello.camera_rate_hz,
             hello.mode,
+            hello.mic_latency_s,
         )
         await self._send(
             {
@@ -244,6 +255,8 @@ class StreamHandler:
                 "h": hello.h,
                 "control_rate_hz": policy.control_rate_hz,
                 "frame_offsets": policy.frame_offsets,
+                "camera_rate_hz": policy.camera_rate_hz,
+                "mic_latency_s": hello.mic_latency_s,
                 "audio_window_s": state.audio_window_s,
                 "uses_audio": policy.uses_audio,
                 "limits": {
@@ -300,6 +313,7 @@ class StreamHandler:
         if samples.shape[0] == 0:
             return
         self.session.push_audio(samples, first, capture_time)
+        self._audio_arrived.set()
         self._maybe_tick(received)
 
     def _on_frame(self, msg: dict[str, Any]) -> None:
@@ -381,6 +395,7 @@ class StreamHandler:
         assert self.session is not None
         while req is not None:
             started = time.perf_counter()
+            waited = await self._wait_for_audio(req.observation_time)
             try:
                 res = await self.state.pool.run(
                     req.kind, self.session.compute, req.observation_time
@@ -409,8 +424,32 @@ class StreamHandler:
                     }
                 )
             else:
+                res.value.timings["audio_wait_ms"] = waited * 1e3
                 await self._send_chunk(req, res, started)
             req, self._pending = self._pending, None
+
+    async def _wait_for_audio(self, observation_time: float) -> float:
+        """Wait (at most ``HT_AUDIO_WAIT_S``) until the audio the observation's window ends at
+        has arrived: with a mic latency, or an act sent right after its frame, it is still on
+        its way. Returns the seconds waited. Past the deadline the computation goes ahead and
+        the window is clamped to the newest audio (the chunk reports both ends)."""
+        assert self.session is not None
+        wanted = self.session.wanted_audio_end(observation_time)
+        if wanted is None:
+            return 0.0
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        deadline = t0 + self.settings.audio_wait_s
+        while (self.session.next_sample or 0) < wanted:
+            left = deadline - loop.time()
+            if left <= 0:
+                break
+            self._audio_arrived.clear()
+            try:
+                await asyncio.wait_for(self._audio_arrived.wait(), left)
+            except TimeoutError:
+                break
+        return loop.time() - t0
 
     async def _send_chunk(self, req: _Req, res: Any, started: float) -> None:
         assert self.session is not None
@@ -434,6 +473,7 @@ class StreamHandler:
             "control_dt_s": 1.0 / p.control_rate_hz,
             "audio_end_sample": out.audio_end_sample,
             "audio_end_time": out.audio_end_time,
+            "audio_wanted_end_sample": out.audio_wanted_end_sample,
             "audio_real_fraction": out.audio_real_fraction,
             "frame_times": out.frame_times,
             "skipped_ticks": skipped,

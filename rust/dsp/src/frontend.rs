@@ -295,13 +295,16 @@ impl Stream {
         capture_rate: u32,
         mask: Option<&[bool]>,
         decoding: Decoding,
+        history: usize,
     ) -> Result<Stream> {
         let used = validate_mask(channels, mask)?;
         if capture_rate == 0 {
             return Err(DspError::value("rate=0: the capture rate must be positive"));
         }
         let cfg = &engine.cfg;
-        let keep = cfg.span() + 2 * cfg.hop + cfg.n_fft;
+        // `history` extra model samples are retained so that `window_at` can serve windows
+        // ending that much before the newest sample.
+        let keep = cfg.span() + 2 * cfg.hop + cfg.n_fft + history;
         let f = engine.n_bins();
         let mut worker = engine.worker();
         let mut zero_row = vec![0.0f32; f];
@@ -488,15 +491,15 @@ impl Stream {
         }
     }
 
-    fn capture_span(&self) -> (f64, f64) {
-        let m = self.model_end();
+    fn capture_span(&self, m: i64) -> (f64, f64) {
         let (a, b) = window_span(&self.engine, m);
         let r = self.kernel.orig as f64 / self.kernel.new as f64;
         (a as f64 * r, b as f64 * r)
     }
 
     fn prune_gaps(&mut self) {
-        let (ca, _) = self.capture_span();
+        // Keep every gap that a window inside the retained model samples can still overlap.
+        let ca = self.model_start as f64 * self.kernel.orig as f64 / self.kernel.new as f64;
         while let Some(&(a, b)) = self.gaps.front() {
             if (b as f64) < ca {
                 self.pruned_gap += b - a;
@@ -526,9 +529,15 @@ impl Stream {
             }
             self.engine.finalize(out);
         }
-        let (ca, cb) = self.capture_span();
+        self.info(self.model_end(), self.consumed())
+    }
+
+    /// Real fraction and gap fill of the window ending at internal capture sample `n`
+    /// (model end `m`).
+    fn info(&self, m: i64, n: i64) -> WindowInfo {
+        let (ca, cb) = self.capture_span(m);
         let len = (cb - ca).max(1e-12);
-        let real_end = self.consumed() as f64;
+        let real_end = n as f64;
         let mut real = (cb.min(real_end) - ca.max(0.0)).max(0.0);
         let mut gap = 0.0;
         for &(a, b) in &self.gaps {
@@ -536,10 +545,81 @@ impl Stream {
         }
         real = (real - gap).max(0.0);
         WindowInfo {
-            end_sample: self.next_sample_index(),
+            end_sample: self.origin.unwrap_or(0) + n,
             real_fraction: (real / len).clamp(0.0, 1.0),
             gap_samples: gap.round() as i64,
         }
+    }
+
+    /// Whether the window ending at internal capture sample `n` lies in the retained samples.
+    fn retained(&self, n: i64) -> bool {
+        let m = self.kernel.outputs_complete(n);
+        window_span(&self.engine, m).0 >= self.model_start && m <= self.model_end()
+    }
+
+    /// The earliest caller index (exclusive end) that `window_at` accepts now: windows that
+    /// end between it and `next_sample_index()` lie inside the retained history.
+    pub fn earliest_end_sample(&self) -> i64 {
+        let (mut lo, mut hi) = (0i64, self.consumed());
+        if self.retained(lo) {
+            return self.origin.unwrap_or(0);
+        }
+        // retained() is monotonic in n: false up to some point, then true up to consumed().
+        while hi - lo > 1 {
+            let mid = lo + (hi - lo) / 2;
+            if self.retained(mid) {
+                hi = mid;
+            } else {
+                lo = mid;
+            }
+        }
+        self.origin.unwrap_or(0) + hi
+    }
+
+    /// Writes the (T x F) spectrogram of the window ending at caller index `end_sample`
+    /// (exclusive) to `out`: equal to `window` after being pushed only up to `end_sample`.
+    /// The end must lie in `earliest_end_sample()..=next_sample_index()`.
+    pub fn window_at(&mut self, end_sample: i64, out: &mut [f32]) -> Result<WindowInfo> {
+        let next = self.next_sample_index();
+        if end_sample == next {
+            return Ok(self.window(out));
+        }
+        if end_sample > next {
+            return Err(DspError::value(format!(
+                "end_sample={end_sample}: after the newest pushed sample (the window can end at \
+                 most at {next})"
+            )));
+        }
+        let earliest = self.earliest_end_sample();
+        if end_sample < earliest {
+            return Err(DspError::value(format!(
+                "end_sample={end_sample}: outside the retained history (windows can end at \
+                 {earliest}..={next}; retain more history to reach further back)"
+            )));
+        }
+        let n = end_sample - self.origin.unwrap_or(0);
+        let m = self.kernel.outputs_complete(n);
+        let cfg = &self.engine.cfg;
+        if cfg.center {
+            let w = cfg.window_samples;
+            let a = (m - w as i64 - self.model_start) as usize;
+            self.engine
+                .centred_window(&mut self.worker, &self.model[a..a + w], out);
+        } else {
+            let (hop, n_fft, t) = (cfg.hop as i64, cfg.n_fft, cfg.n_frames as i64);
+            let f = self.zero_row.len();
+            let last = floor_div(m - n_fft as i64, hop);
+            for (j, fr) in (last - t + 1..=last).enumerate() {
+                let a = (fr * hop - self.model_start) as usize;
+                self.engine.frame(
+                    &mut self.worker,
+                    &self.model[a..a + n_fft],
+                    &mut out[j * f..(j + 1) * f],
+                );
+            }
+            self.engine.finalize(out);
+        }
+        Ok(self.info(m, n))
     }
 }
 
@@ -605,6 +685,7 @@ mod tests {
                 32000,
                 None,
                 Decoding::default(),
+                0,
             )
             .unwrap();
             // Pushed stream: blocks with gaps; build the zero-filled reference alongside.
@@ -658,6 +739,7 @@ mod tests {
             48000,
             None,
             Decoding::default(),
+            0,
         )
         .unwrap();
         st.push(Samples::I16(&x[..2000]), Some(0), Some(0.0))
@@ -700,6 +782,94 @@ mod tests {
         let info2 = st.window(&mut out);
         assert_eq!(info2, info);
         assert_eq!(out, want);
+    }
+
+    #[test]
+    fn window_at_equals_batch_inside_history() {
+        for center in [false, true] {
+            let engine = Arc::new(Engine::new(cfg(center)).unwrap());
+            let kernel = Arc::new(ResampleKernel::new(32000, 16000, 6, 0.99).unwrap());
+            let x = noise(170_000, 2);
+            let mut st = Stream::new(
+                engine.clone(),
+                kernel.clone(),
+                2,
+                32000,
+                None,
+                Decoding::default(),
+                4000,
+            )
+            .unwrap();
+            // A gap at 9000 so that real_fraction is checked on earlier windows too.
+            st.push(Samples::I16(&x[..2 * 9000]), Some(0), None)
+                .unwrap();
+            st.push(Samples::I16(&x[2 * 9000..]), Some(9500), None)
+                .unwrap();
+            let mut filled = x[..2 * 9000].to_vec();
+            filled.extend(std::iter::repeat_n(0i16, 2 * 500));
+            filled.extend_from_slice(&x[2 * 9000..]);
+            let next = st.next_sample_index();
+            assert_eq!(next, 170_500);
+            let earliest = st.earliest_end_sample();
+            assert!(earliest > 0, "old samples must have been dropped");
+            // At least the requested history (4000 model samples = 8000 capture samples).
+            assert!(next - earliest >= 8000, "{earliest}");
+            let (t, f) = (engine.cfg.n_frames, engine.n_bins());
+            let mut out = vec![0.0f32; t * f];
+            let mut want = vec![0.0f32; t * f];
+            for end in [
+                next,
+                next - 1,
+                next - 317,
+                next - 2000,
+                earliest + 1,
+                earliest,
+            ] {
+                let info = st.window_at(end, &mut out).unwrap();
+                batch(
+                    &engine,
+                    &kernel,
+                    Samples::I16(&filled[..2 * end as usize]),
+                    2,
+                    None,
+                    Decoding::default(),
+                    &[end],
+                    1,
+                    &mut want,
+                )
+                .unwrap();
+                assert_eq!(out, want, "center={center} end={end}");
+                assert_eq!(info.end_sample, end);
+                // The reference: a stream pushed only up to `end`.
+                let mut r = Stream::new(
+                    engine.clone(),
+                    kernel.clone(),
+                    2,
+                    32000,
+                    None,
+                    Decoding::default(),
+                    0,
+                )
+                .unwrap();
+                let cut = (end as usize).min(9000);
+                r.push(Samples::I16(&x[..2 * cut]), Some(0), None).unwrap();
+                if end > 9500 {
+                    r.push(
+                        Samples::I16(&filled[2 * 9500..2 * end as usize]),
+                        Some(9500),
+                        None,
+                    )
+                    .unwrap();
+                }
+                let mut o2 = vec![0.0f32; t * f];
+                let i2 = r.window(&mut o2);
+                assert_eq!(info, i2, "center={center} end={end}");
+            }
+            let e = st.window_at(earliest - 1, &mut out).unwrap_err();
+            assert!(e.message.contains(&format!("end_sample={}", earliest - 1)));
+            let e = st.window_at(next + 1, &mut out).unwrap_err();
+            assert!(e.message.contains(&format!("end_sample={}", next + 1)));
+        }
     }
 
     #[test]

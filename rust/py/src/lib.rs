@@ -406,13 +406,15 @@ struct NativeStream {
 #[pymethods]
 impl NativeStream {
     #[new]
-    #[pyo3(signature = (config, channels, rate, channel_mask=None))]
+    #[pyo3(signature = (config, channels, rate, channel_mask=None, history=0))]
     fn new(
         config: &NativeConfig,
         channels: i64,
         rate: i64,
         channel_mask: Option<Vec<bool>>,
+        history: i64,
     ) -> PyResult<Self> {
+        let history = nonneg_usize(history, "history")?;
         let rate = positive_u32(rate, "rate")?;
         let channels = usize::try_from(channels)
             .ok()
@@ -428,6 +430,7 @@ impl NativeStream {
             rate,
             channel_mask.as_deref(),
             config.decoding,
+            history,
         )
         .map_err(to_py)?;
         Ok(NativeStream {
@@ -459,14 +462,24 @@ impl NativeStream {
             .map_err(to_py)
     }
 
-    /// (spectrogram (1, T, F), end_sample, real_fraction, gap_samples)
+    /// (spectrogram (1, T, F), end_sample, real_fraction, gap_samples) of the window ending at
+    /// `end_sample` (default: everything pushed).
     #[allow(clippy::type_complexity)]
+    #[pyo3(signature = (end_sample=None))]
     fn window<'py>(
         &mut self,
         py: Python<'py>,
+        end_sample: Option<i64>,
     ) -> PyResult<(Bound<'py, PyArray3<f32>>, i64, f64, i64)> {
         let mut out = vec![0.0f32; self.t * self.f];
-        let info = self.inner.window(&mut out);
+        let info = match end_sample {
+            None => self.inner.window(&mut out),
+            Some(e) => {
+                let inner = &mut self.inner;
+                let buf = &mut out;
+                py.detach(|| inner.window_at(e, buf)).map_err(to_py)?
+            }
+        };
         let arr = Array3::from_shape_vec((1, self.t, self.f), out)
             .map_err(|e| PyValueError::new_err(e.to_string()))?;
         Ok((
@@ -480,6 +493,11 @@ impl NativeStream {
     #[getter]
     fn next_sample_index(&self) -> i64 {
         self.inner.next_sample_index()
+    }
+
+    #[getter]
+    fn earliest_end_sample(&self) -> i64 {
+        self.inner.earliest_end_sample()
     }
 
     #[getter]
