@@ -22,7 +22,7 @@ websockets = pytest.importorskip("websockets")
 
 from ht_service import wire  # noqa: E402
 from ht_service.episodes import EpisodeReader  # noqa: E402
-from ht_service.frontend import FrontendConfig, spectrogram  # noqa: E402
+from ht_service.frontend import FrontendConfig, StreamingFrontend, spectrogram  # noqa: E402
 from ht_service.imaging import ImageSpec, preprocess  # noqa: E402
 from ht_service.runtime import select_frame_indices  # noqa: E402
 from ht_service.server.app import create_app  # noqa: E402
@@ -281,9 +281,18 @@ def test_stream_waits_briefly_for_the_latency_audio_then_clamps(server, bundle, 
     t, idx, end = _training_sample(reader, 45)
     ref = _torch_actions(bundle, reader, idx, end)
     t_frame = float(reader.frame_times_s[idx[-1]])
-    msgs = episode_messages(reader, t_frame)  # audio only up to the frame's capture time
-    later = episode_messages(reader, t_frame + 0.2, t_start=t_frame + 1e-9)
-    later = [m for m in later if m["type"] == "audio"]
+    # the recorded blocks up to the current frame go before the act (they end less than one
+    # block, 33 ms, past the frame: short of the 40 ms latency); the blocks after it follow it
+    every = episode_messages(reader, t_frame + 0.2)
+    k = next(
+        i
+        for i, m in enumerate(every)
+        if m["type"] == "frame" and m["capture_time"] == pytest.approx(t_frame, abs=1e-9)
+    )
+    msgs, later = every[: k + 1], [m for m in every[k + 1 :] if m["type"] == "audio"]
+    sent = msgs[k - 1] if msgs[k - 1]["type"] == "audio" else msgs[k - 2]
+    sent_end = sent["first_sample_index"] + len(sent["pcm"]) // 8
+    assert sent_end < first + end  # the window's audio is really still missing at the act
 
     async def stream() -> tuple[dict, dict]:
         async with websockets.connect(_ws_url(server)) as ws:
@@ -314,6 +323,12 @@ def test_stream_waits_briefly_for_the_latency_audio_then_clamps(server, bundle, 
     waited, clamped = asyncio.run(stream())
     assert waited["type"] == "chunk", waited
     assert waited["audio_end_sample"] == waited["audio_wanted_end_sample"] == first + end
+    # no gap: the same share of real signal as the contiguous recording (it starts 2 s back)
+    fc = FrontendConfig.from_dict(json.loads((bundle[3] / "manifest.json").read_text())["frontend"])
+    ref_st = StreamingFrontend(fc, 4, 32000, dtype=reader.meta["audio_dtype"])
+    ref_st.push(np.ascontiguousarray(reader.audio[:end]), first_sample_index=first)
+    assert waited["audio_real_fraction"] == pytest.approx(ref_st.window().real_fraction, abs=1e-9)
+    assert waited["timings"]["audio_wait_ms"] > 0.0
     np.testing.assert_allclose(waited["actions"], ref, atol=1e-4, rtol=0)
     assert clamped["type"] == "chunk", clamped
     newest = int(later[-1]["first_sample_index"]) + len(later[-1]["pcm"]) // 8
