@@ -100,4 +100,64 @@ fn main() {
         best = best.min(t.elapsed().as_secs_f64());
     }
     println!("downmix 65792 x 4 (best): {:.1} us", best * 1e6);
+
+    // End to end: the benchmark's window (65 792 x 4 int16 at 32 kHz), medians of 300.
+    let cfg = e.cfg.clone();
+    let k = ResampleKernel::new(32000, 16000, 6, 0.99).unwrap();
+    let mut out = vec![0.0f32; 200 * 128];
+    let med = |f: &mut dyn FnMut()| {
+        for _ in 0..10 {
+            f();
+        }
+        let mut ts: Vec<f64> = (0..300)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64()
+            })
+            .collect();
+        ts.sort_by(f64::total_cmp);
+        ts[150] * 1e6
+    };
+    let full = med(&mut || {
+        batch(
+            &e,
+            &k,
+            Samples::I16(&data),
+            4,
+            None,
+            Decoding::default(),
+            &[65792],
+            1,
+            &mut out,
+        )
+        .unwrap()
+    });
+    println!("batch paper16k window (median of 300): {full:.1} us");
+    let model: Vec<f32> = (0..32896 + 64)
+        .map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5)
+        .collect();
+    let mut rs_out = vec![0.0f32; 32896];
+    let mono: Vec<f32> = (0..65792 + 64)
+        .map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5)
+        .collect();
+    let rs = med(&mut || k.compute_groups(&mono, -13, 0, 32896, &mut rs_out));
+    println!("resample 32896 outputs (median): {rs:.1} us");
+    let frames = med(&mut || {
+        for (t, row) in out.chunks_exact_mut(128).enumerate() {
+            e.frame(&mut w, &model[t * 160..t * 160 + 1024], row);
+        }
+    });
+    println!("200 frames (median): {frames:.1} us");
+    let fin = med(&mut || e.finalize(&mut out));
+    println!("finalize 200 x 128 (median): {fin:.1} us");
+    let _ = cfg;
+    let power: Vec<f32> = (0..513).map(|i| ((i * 7919) % 1000) as f32 / 1000.0).collect();
+    let mut bands = vec![0.0f32; 128];
+    let b = med(&mut || {
+        for _ in 0..200 {
+            e.bank.apply(std::hint::black_box(&power), &mut bands);
+        }
+    });
+    println!("200 bank.apply (median): {b:.1} us; {} weights", e.bank.weights.len());
 }

@@ -351,7 +351,7 @@ impl SparseBank {
     }
 
     #[inline(always)]
-    fn apply(&self, power: &[f32], out: &mut [f32]) {
+    pub fn apply(&self, power: &[f32], out: &mut [f32]) {
         for (o, &(start, off, len)) in out.iter_mut().zip(&self.bands) {
             let p = &power[start..start + len];
             let w = &self.weights[off..off + len];
