@@ -86,6 +86,7 @@ def _export_module(module: Any, args: tuple, path: Path, inputs: list[str], outp
     """torch.onnx.export with a dynamic batch dimension on every input and output."""
     torch = _torch()
     dyn = {name: {0: "batch"} for name in inputs + outputs}
+    common = dict(input_names=inputs, output_names=outputs)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
@@ -93,8 +94,7 @@ def _export_module(module: Any, args: tuple, path: Path, inputs: list[str], outp
                 module,
                 args,
                 str(path),
-                input_names=inputs,
-                output_names=outputs,
+                **common,
                 dynamic_axes=dyn,
                 opset_version=OPSET,
                 do_constant_folding=True,
@@ -107,8 +107,7 @@ def _export_module(module: Any, args: tuple, path: Path, inputs: list[str], outp
                 module,
                 args,
                 str(path),
-                input_names=inputs,
-                output_names=outputs,
+                **common,
                 dynamic_shapes=tuple({0: batch} for _ in args),
                 dynamo=True,
                 external_data=False,

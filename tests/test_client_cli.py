@@ -5,7 +5,6 @@ through a pipe in a subprocess; a clear failure when no server answers."""
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -17,6 +16,7 @@ from ht_service.episodes import EpisodeReader, validate_folder
 from ht_service.imaging import encode_jpeg
 
 sys.path.insert(0, str(Path(__file__).parent))
+from live_service import free_port
 from test_client_stream import ProtocolServer
 
 from ht_service.episodes import EpisodeWriter
@@ -25,10 +25,23 @@ ROOT = Path(__file__).resolve().parents[1]
 RATE = 32000
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def _keyboard_record(out: Path, duration_s: str) -> list[str]:
+    """`ht-client record` with keyboard teleop on the ideal arm, to ``out/demo.h5``."""
+    return [sys.executable, "-m", "client.cli", "record", "--teleop", "keyboard", "--arm",
+            "kinematic", "--out", str(out), "--name", "demo.h5", "--duration", duration_s,
+            "--quiet"]  # fmt: skip
+
+
+def _env() -> dict[str, str]:
+    return dict(os.environ, PYTHONPATH=str(ROOT))
+
+
+def _record_with_keys(out: Path, duration_s: str, keys: bytes) -> subprocess.CompletedProcess:
+    """The keyboard recording in a subprocess, ``keys`` piped to its stdin."""
+    return subprocess.run(
+        _keyboard_record(out, duration_s), input=keys, capture_output=True, env=_env(),
+        timeout=60, cwd=ROOT,
+    )  # fmt: skip
 
 
 def _episode(path: Path, seconds: float = 3.0, mic_latency_s: float = 0.0) -> Path:
@@ -52,7 +65,7 @@ def _episode(path: Path, seconds: float = 3.0, mic_latency_s: float = 0.0) -> Pa
 
 def test_run_streams_replayed_sensors_executes_chunks_and_records(tmp_path: Path) -> None:
     ep = _episode(tmp_path / "src.h5", mic_latency_s=0.04)
-    server = ProtocolServer(_free_port()).start()
+    server = ProtocolServer(free_port()).start()
     out = tmp_path / "run.h5"
     try:
         rc = main(
@@ -101,7 +114,7 @@ def test_run_without_a_server_fails_clearly(tmp_path: Path, capsys) -> None:
             "--arm",
             "kinematic",
             "--server",
-            f"ws://127.0.0.1:{_free_port()}/v1/stream",
+            f"ws://127.0.0.1:{free_port()}/v1/stream",
             "--connect-timeout",
             "0.5",
             "--quiet",
@@ -112,12 +125,7 @@ def test_run_without_a_server_fails_clearly(tmp_path: Path, capsys) -> None:
 
 
 def test_record_with_keyboard_teleop_writes_a_valid_episode(tmp_path: Path) -> None:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.run(
-        [sys.executable, "-m", "client.cli", "record", "--teleop", "keyboard", "--arm",
-         "kinematic", "--out", str(tmp_path), "--name", "demo.h5", "--duration", "1", "--quiet"],
-        input=b"ww", capture_output=True, env=env, timeout=60, cwd=ROOT,
-    )  # fmt: skip
+    proc = _record_with_keys(tmp_path, duration_s="1", keys=b"ww")
     # No Enter: the recording ends at --duration, with success unknown.
     assert proc.returncode == 0, proc.stderr.decode()
     [summary] = validate_folder(tmp_path)
@@ -134,12 +142,7 @@ def test_record_with_keyboard_teleop_writes_a_valid_episode(tmp_path: Path) -> N
 
 
 def test_record_ends_on_enter_with_success(tmp_path: Path) -> None:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.run(
-        [sys.executable, "-m", "client.cli", "record", "--teleop", "keyboard", "--arm",
-         "kinematic", "--out", str(tmp_path), "--name", "demo.h5", "--duration", "20", "--quiet"],
-        input=b"r\n", capture_output=True, env=env, timeout=60, cwd=ROOT,
-    )  # fmt: skip
+    proc = _record_with_keys(tmp_path, duration_s="20", keys=b"r\n")
     assert proc.returncode == 0, proc.stderr.decode()
     with EpisodeReader(tmp_path / "demo.h5") as r:
         # "r" and Enter arrive in the first tick: one step up, then the demonstration ends.
@@ -151,11 +154,9 @@ def test_sigterm_during_a_recording_keeps_the_episode(tmp_path: Path) -> None:
     import signal
     import time
 
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.Popen(
-        [sys.executable, "-m", "client.cli", "record", "--teleop", "keyboard", "--arm",
-         "kinematic", "--out", str(tmp_path), "--name", "demo.h5", "--duration", "30", "--quiet"],
-        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT,
+        _keyboard_record(tmp_path, duration_s="30"),
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(), cwd=ROOT,
     )  # fmt: skip
     try:
         deadline = time.monotonic() + 30

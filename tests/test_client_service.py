@@ -6,13 +6,13 @@ of the deadline, and the client reconnects and carries on when the server return
 from __future__ import annotations
 
 import contextlib
-import socket
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from live_service import Uvicorn, default_or_tiny_bundle, free_port
 
 from client.arms.kinematic import KinematicArm
 from client.clocks import WallClock
@@ -23,13 +23,6 @@ from client.stream import StreamClient
 from ht_service.episodes import EpisodeReader
 
 TOKEN = "client-test-token-123"
-DEFAULT_BUNDLE = Path(__file__).resolve().parents[1] / "ht_service/data/default_bundle"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -41,57 +34,12 @@ def episode(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def bundle(tmp_path_factory, episode) -> Path | None:
-    """The committed default bundle when there is one (no torch needed), else a tiny one."""
-    if (DEFAULT_BUNDLE / "manifest.json").exists():
-        return None
-    pytest.importorskip("torch", reason="building a test bundle needs torch")
-    from ht_service.server.testing import make_tiny_bundle
-
-    return make_tiny_bundle(tmp_path_factory.mktemp("b") / "bundle", seed=2)[3]
-
-
-class Uvicorn:
-    """The service on a fixed loopback port, so it can be stopped and started again there."""
-
-    def __init__(self, bundle: Path | None, port: int) -> None:
-        self.bundle, self.port = bundle, port
-        self._server = None
-        self._thread: threading.Thread | None = None
-
-    def start(self) -> Uvicorn:
-        import uvicorn
-
-        from ht_service.server.app import create_app
-        from ht_service.server.settings import Settings
-        from ht_service.server.testing import wait_ready
-
-        app = create_app(Settings(bundle=self.bundle, token=TOKEN))
-        config = uvicorn.Config(
-            app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="on"
-        )
-        self._server = uvicorn.Server(config)
-        self._thread = threading.Thread(target=self._server.run, daemon=True)
-        self._thread.start()
-        t0 = time.monotonic()
-        while not self._server.started:
-            assert self._thread.is_alive() and time.monotonic() - t0 < 60, "uvicorn did not start"
-            time.sleep(0.01)
-        wait_ready(f"http://127.0.0.1:{self.port}", token=TOKEN)
-        return self
-
-    def stop(self) -> None:
-        self._server.should_exit = True
-        self._server.force_exit = True
-        self._thread.join(10)
-
-    @property
-    def ws_url(self) -> str:
-        return f"ws://127.0.0.1:{self.port}/v1/stream"
+    return default_or_tiny_bundle(tmp_path_factory, seed=2)
 
 
 @pytest.fixture(scope="module")
 def service(bundle):
-    srv = Uvicorn(bundle, _free_port()).start()
+    srv = Uvicorn(bundle, free_port(), token=TOKEN).start()
     yield srv
     srv.stop()
 
@@ -148,7 +96,7 @@ class _LoggingArm(KinematicArm):
 
 
 def test_server_killed_mid_run_watchdog_holds_and_client_reconnects(bundle, episode) -> None:
-    srv = Uvicorn(bundle, _free_port()).start()
+    srv = Uvicorn(bundle, free_port(), token=TOKEN).start()
     clock = WallClock()
     arm = _LoggingArm(clock)
     safety = SafetyLayer(arm, clock)
@@ -185,7 +133,7 @@ def test_server_killed_mid_run_watchdog_holds_and_client_reconnects(bundle, epis
         first_hold = min(t for t, _, n in done_ticks if t > last_exec and n > holds_then)
         assert first_hold - (last_exec + safety.period_s) <= safety.period_s + 1e-6
         holds_after = [t for t in arm.hold_times if t >= first_hold - 0.05]
-        srv = Uvicorn(bundle, srv.port).start()
+        srv = Uvicorn(bundle, srv.port, token=TOKEN).start()
         assert client.wait_connected(10)
         assert done.wait(15)
         assert client.stats.connects == 2

@@ -9,24 +9,18 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import socket
 import threading
 import time
 
 import numpy as np
 import pytest
+from live_service import free_port
 
 from client.interfaces import AudioBlock, CameraFrame
 from client.stream import StreamClient
 from ht_service import wire
 
 RATE = 32000
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class ProtocolServer:
@@ -228,7 +222,7 @@ def _audio(first: int, n: int = 1067) -> AudioBlock:
 
 
 def test_hello_audio_frames_and_a_chunk() -> None:
-    server = ProtocolServer(_free_port(), token="s3cret").start()
+    server = ProtocolServer(free_port(), token="s3cret").start()
     try:
         with _client(server.port, token="s3cret", robot_id="panda-1") as client:
             assert client.wait_connected(5)
@@ -264,7 +258,7 @@ def test_hello_audio_frames_and_a_chunk() -> None:
 
 
 def test_hello_carries_the_mic_latency_calibration() -> None:
-    server = ProtocolServer(_free_port()).start()
+    server = ProtocolServer(free_port()).start()
     try:
         with _client(server.port, mic_latency_s=0.025) as client:
             assert client.wait_connected(5)
@@ -283,7 +277,7 @@ def test_hello_carries_the_mic_latency_calibration() -> None:
 
 
 def test_large_audio_blocks_are_split_to_the_servers_limit() -> None:
-    server = ProtocolServer(_free_port()).start()
+    server = ProtocolServer(free_port()).start()
     try:
         with _client(server.port) as client:
             assert client.wait_connected(5)
@@ -297,7 +291,7 @@ def test_large_audio_blocks_are_split_to_the_servers_limit() -> None:
 
 
 def test_reply_to_an_older_request_is_rejected() -> None:
-    server = ProtocolServer(_free_port()).start()
+    server = ProtocolServer(free_port()).start()
     server.hold_replies = True
     try:
         with _client(server.port) as client:
@@ -317,7 +311,7 @@ def test_reply_to_an_older_request_is_rejected() -> None:
 
 
 def test_reconnect_resends_hello_recent_history_and_the_pending_request() -> None:
-    port = _free_port()
+    port = free_port()
     server = ProtocolServer(port).start()
     client = _client(port).start()
     try:
@@ -359,7 +353,7 @@ def test_reconnect_resends_hello_recent_history_and_the_pending_request() -> Non
 
 
 def test_connects_once_the_server_comes_up() -> None:
-    port = _free_port()
+    port = free_port()
     client = _client(port).start()
     try:
         time.sleep(0.2)  # refused a few times, backing off
@@ -372,7 +366,7 @@ def test_connects_once_the_server_comes_up() -> None:
 
 
 def test_wrong_token_is_fatal_and_not_retried() -> None:
-    server = ProtocolServer(_free_port(), token="right").start()
+    server = ProtocolServer(free_port(), token="right").start()
     try:
         client = _client(server.port, token="wrong").start()
         assert not client.wait_connected(2)
@@ -390,7 +384,7 @@ def test_wrong_token_is_fatal_and_not_retried() -> None:
 
 
 def test_ping_estimates_round_trip_and_clock_offset() -> None:
-    server = ProtocolServer(_free_port()).start()
+    server = ProtocolServer(free_port()).start()
     try:
         with _client(server.port) as client:
             assert client.wait_connected(5)
@@ -428,7 +422,7 @@ def test_sync_mode_on_a_simulated_clock_costs_no_simulated_time() -> None:
     from client.executor import Executor
     from client.safety import SafetyLayer
 
-    server = ProtocolServer(_free_port(), delay_s=0.05).start()  # 50 ms of wall time per reply
+    server = ProtocolServer(free_port(), delay_s=0.05).start()  # 50 ms of wall time per reply
     clock = ManualClock()
     arm = KinematicArm(clock)
     infos = []
@@ -465,7 +459,7 @@ def test_an_error_reply_makes_the_executor_ask_again_at_the_next_tick() -> None:
     from client.executor import Executor
     from client.safety import SafetyLayer
 
-    server = ProtocolServer(_free_port()).start()
+    server = ProtocolServer(free_port()).start()
     server.fail_acts = 1
     clock = ManualClock()
     infos = []
@@ -488,7 +482,7 @@ def test_an_error_reply_makes_the_executor_ask_again_at_the_next_tick() -> None:
 
 
 def test_a_malformed_chunk_fails_the_request_and_keeps_the_session() -> None:
-    server = ProtocolServer(_free_port()).start()
+    server = ProtocolServer(free_port()).start()
     server.malformed_acts = 1
     try:
         with _client(server.port) as client:

@@ -4,6 +4,7 @@ the watchdog and the clean stop on errors. Real arm object (KinematicArm), real 
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -213,39 +214,40 @@ def test_watchdog_holds_exactly_at_the_deadline() -> None:
     assert layer.check_watchdog() and layer.interventions["watchdog"] == 2
 
 
-def test_watchdog_thread_holds_a_hung_loop_on_the_wall_clock() -> None:
+@pytest.fixture
+def watched() -> Iterator[tuple[WallClock, KinematicArm, SafetyLayer]]:
+    """The safety layer on the wall clock with its watchdog thread running (stopped after)."""
     clock = WallClock()
     arm = KinematicArm(clock)
     layer = SafetyLayer(arm, clock)
     layer.start_watchdog_thread()
     try:
-        layer.step(np.array([0.001, 0, 0, 0, 0, 0]))
-        t0 = time.monotonic()
-        while arm.holds == 0 and time.monotonic() - t0 < 1.0:
-            time.sleep(0.002)
-        held_after = time.monotonic() - t0
-        assert arm.holds == 1
-        # Deadline one period after the step, half a period of slack for the control loop.
-        assert DT <= held_after < 2 * DT + 0.05  # slack for a loaded machine
+        yield clock, arm, layer
     finally:
         layer.stop()
 
 
-def test_watchdog_thread_does_not_race_a_loop_that_is_on_time() -> None:
-    clock = WallClock()
-    arm = KinematicArm(clock)
-    layer = SafetyLayer(arm, clock)
-    layer.start_watchdog_thread()
-    try:
-        t0 = clock.now()
-        late = 0  # on a loaded machine a wake-up can be late; only those may trip the watchdog
-        for k in range(20):
-            clock.sleep_until(t0 + k * DT)
-            late += clock.now() - (t0 + k * DT) > DT / 2 - 0.005
-            layer.step(np.array([0.0005, 0, 0, 0, 0, 0]), now_s=t0 + k * DT)
-        assert arm.holds <= late and layer.interventions["watchdog"] <= late
-    finally:
-        layer.stop()
+def test_watchdog_thread_holds_a_hung_loop_on_the_wall_clock(watched) -> None:
+    _, arm, layer = watched
+    layer.step(np.array([0.001, 0, 0, 0, 0, 0]))
+    t0 = time.monotonic()
+    while arm.holds == 0 and time.monotonic() - t0 < 1.0:
+        time.sleep(0.002)
+    held_after = time.monotonic() - t0
+    assert arm.holds == 1
+    # Deadline one period after the step, half a period of slack for the control loop.
+    assert DT <= held_after < 2 * DT + 0.05  # slack for a loaded machine
+
+
+def test_watchdog_thread_does_not_race_a_loop_that_is_on_time(watched) -> None:
+    clock, arm, layer = watched
+    t0 = clock.now()
+    late = 0  # on a loaded machine a wake-up can be late; only those may trip the watchdog
+    for k in range(20):
+        clock.sleep_until(t0 + k * DT)
+        late += clock.now() - (t0 + k * DT) > DT / 2 - 0.005
+        layer.step(np.array([0.0005, 0, 0, 0, 0, 0]), now_s=t0 + k * DT)
+    assert arm.holds <= late and layer.interventions["watchdog"] <= late
 
 
 class _FaultyArm(KinematicArm):

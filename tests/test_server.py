@@ -20,6 +20,8 @@ import pytest
 torch = pytest.importorskip("torch")
 websockets = pytest.importorskip("websockets")
 
+from live_service import free_port  # noqa: E402
+
 from ht_service import wire  # noqa: E402
 from ht_service.episodes import EpisodeReader  # noqa: E402
 from ht_service.frontend import FrontendConfig, StreamingFrontend, spectrogram  # noqa: E402
@@ -606,14 +608,6 @@ def test_serves_default_bundle_without_configuration(monkeypatch):
         assert model["training"]["default_bundle"] is True
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_uvicorn_command_line(bundle, tmp_path):
     """`uvicorn ht_service:app` itself (the README's first command), and its bind refusal."""
     import os
@@ -622,7 +616,7 @@ def test_uvicorn_command_line(bundle, tmp_path):
 
     env = {k: v for k, v in os.environ.items() if not k.startswith(("HT_", "UVICORN_"))}
     env["HT_BUNDLE"] = str(bundle[3])
-    port = _free_port()
+    port = free_port()
     proc = subprocess.Popen(
         [sys.executable, "-m", "uvicorn", "ht_service:app", "--port", str(port)],
         env=env,
@@ -638,7 +632,7 @@ def test_uvicorn_command_line(bundle, tmp_path):
     # beyond loopback without a token: uvicorn exits at startup with the reason in its log
     out = subprocess.run(
         [sys.executable, "-m", "uvicorn", "ht_service:app", "--host", "0.0.0.0", "--port",
-         str(_free_port())],
+         str(free_port())],
         env=env, capture_output=True, timeout=60,
     )  # fmt: skip
     assert out.returncode != 0

@@ -9,9 +9,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import socket
-import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -19,67 +16,17 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "osmesa")  # before MuJoCo is first imported
 pytest.importorskip("mujoco")
 
+from live_service import Uvicorn, default_or_tiny_bundle, free_port
+
 from client.sim.evaluate import run_policy_episode, stream_url
 from client.sim.tasks import make_task
 
-DEFAULT_BUNDLE = Path(__file__).resolve().parents[1] / "ht_service/data/default_bundle"
 RENDER = (48, 64)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
 def bundle(tmp_path_factory) -> Path | None:
-    """The committed default bundle when there is one (no torch needed), else a tiny one."""
-    if (DEFAULT_BUNDLE / "manifest.json").exists():
-        return None
-    pytest.importorskip("torch", reason="building a test bundle needs torch")
-    from ht_service.server.testing import make_tiny_bundle
-
-    return make_tiny_bundle(tmp_path_factory.mktemp("b") / "bundle", seed=3)[3]
-
-
-class Uvicorn:
-    """The service on a fixed loopback port, so it can be stopped and started again there."""
-
-    def __init__(self, bundle: Path | None, port: int) -> None:
-        self.bundle, self.port = bundle, port
-        self._server = None
-        self._thread: threading.Thread | None = None
-
-    def start(self) -> Uvicorn:
-        import uvicorn
-
-        from ht_service.server.app import create_app
-        from ht_service.server.settings import Settings
-        from ht_service.server.testing import wait_ready
-
-        app = create_app(Settings(bundle=self.bundle))
-        config = uvicorn.Config(
-            app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="on"
-        )
-        self._server = uvicorn.Server(config)
-        self._thread = threading.Thread(target=self._server.run, daemon=True)
-        self._thread.start()
-        t0 = time.monotonic()
-        while not self._server.started:
-            assert self._thread.is_alive() and time.monotonic() - t0 < 60, "uvicorn did not start"
-            time.sleep(0.01)
-        wait_ready(self.url)
-        return self
-
-    def stop(self) -> None:
-        self._server.should_exit = True
-        self._server.force_exit = True
-        self._thread.join(10)
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
+    return default_or_tiny_bundle(tmp_path_factory, seed=3)
 
 
 def test_stream_url_forms():
@@ -91,7 +38,7 @@ def test_stream_url_forms():
 
 
 def test_closed_loop_episode_through_the_real_service_completes(bundle, tmp_path):
-    srv = Uvicorn(bundle, _free_port()).start()
+    srv = Uvicorn(bundle, free_port()).start()
     task = make_task("spatula", render_size=RENDER)
     try:
         r = run_policy_episode(
@@ -114,7 +61,7 @@ def test_closed_loop_episode_through_the_real_service_completes(bundle, tmp_path
 
 
 def test_server_killed_mid_episode_watchdog_holds_then_client_reconnects(bundle):
-    srv = Uvicorn(bundle, _free_port()).start()
+    srv = Uvicorn(bundle, free_port()).start()
     task = make_task("spoon", render_size=RENDER)
     events: dict = {}
 
@@ -161,7 +108,7 @@ def test_server_killed_mid_episode_watchdog_holds_then_client_reconnects(bundle)
 def test_ht_sim_eval_reports_success_and_reward_per_setting(bundle, tmp_path, capsys):
     from ht_service.cli import main
 
-    srv = Uvicorn(bundle, _free_port()).start()
+    srv = Uvicorn(bundle, free_port()).start()
     try:
         out = tmp_path / "report.json"
         rc = main(

@@ -81,6 +81,15 @@ class _ThreadedCamera(SensorSource):
                 break
         return SensorPacket(frames=frames)
 
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        self._release()
+
+    def _release(self) -> None:  # pragma: no cover - device specific
+        """Free the device once the grab thread has stopped."""
+        raise NotImplementedError
+
 
 class OpenCVCamera(_ThreadedCamera):
     """A UVC camera through OpenCV (`pip install opencv-python-headless`)."""
@@ -118,9 +127,7 @@ class OpenCVCamera(_ThreadedCamera):
             return None
         return bgr[:, :, ::-1].copy(), t
 
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(1.0)
+    def _release(self) -> None:
         self._cap.release()
 
 
@@ -161,7 +168,5 @@ class RealSenseCamera(_ThreadedCamera):
             return None
         return np.asanyarray(color.get_data()).copy(), t
 
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(1.0)
+    def _release(self) -> None:
         self._pipeline.stop()

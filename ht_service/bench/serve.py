@@ -56,6 +56,11 @@ def _summ(xs: list[float]) -> dict[str, float]:
     return {"median_ms": _pct(xs, 50), "min_ms": min(xs), "p90_ms": _pct(xs, 90), "n": len(xs)}
 
 
+def _ratios(key: str, slow: list[float], fast: list[float]) -> dict[str, float]:
+    """How many times faster ``fast`` ran than ``slow``: median over median, best over best."""
+    return {f"{key}_median": _pct(slow, 50) / _pct(fast, 50), f"{key}_min": min(slow) / min(fast)}
+
+
 def build_paper_bundle(
     cache: Path, episodes: list[Path], model: str = "paper"
 ) -> tuple[Any, Any, Any, Path]:
@@ -124,8 +129,7 @@ def bench_ort_vs_torch(net: Any, bundle: Path, threads: int, reps: int) -> dict[
         "threads": threads,
         "torch_eager": _summ(t_torch),
         "onnxruntime": _summ(t_ort),
-        "speedup_median": _pct(t_torch, 50) / _pct(t_ort, 50),
-        "speedup_min": min(t_torch) / min(t_ort),
+        **_ratios("speedup", t_torch, t_ort),
         "max_abs_diff": float(np.max(np.abs(got - ref))),
     }
 
@@ -176,8 +180,7 @@ def bench_cached_tick(bundle: Path, episode: Path, threads: int, reps: int) -> d
         "threads": threads,
         "uncached_forward": _summ(t_unc),
         "cached_tick": _summ(t_cac),
-        "ratio_median": _pct(t_unc, 50) / _pct(t_cac, 50),
-        "ratio_min": min(t_unc) / min(t_cac),
+        **_ratios("ratio", t_unc, t_cac),
         "tick_frames_cached": res.timings["frames_cached"],
         "tick_breakdown_ms": {k: round(v, 3) for k, v in res.timings.items() if k.endswith("_ms")},
     }

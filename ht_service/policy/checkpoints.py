@@ -200,27 +200,26 @@ def convert_weights(
         raise ValueError("convert_weights needs at least one of avid, r3m, byola")
     tensors: dict[str, torch.Tensor] = {}
     meta: dict[str, str] = {"format": ENCODERS_FORMAT, "version": "1"}
+
+    def add(prefix: str, src: Any, state: Any, model: Any, what: str, sha: bool = True) -> None:
+        """One part: its state dict (``state``) from ``src``, checked against ``model(sd)``."""
+        sd = state(load_checkpoint_file(src), str(src))
+        if check:
+            apply_state(model(sd), sd, f"{src} ({what})")
+        tensors.update({f"{prefix}.{k}": v for k, v in sd.items()})
+        meta[f"{prefix}_source"] = Path(src).name
+        if sha:
+            meta[f"{prefix}_sha256"] = _sha256(Path(src))
+
+    def byola_model(sd: dict[str, Any]) -> Any:
+        return ByolaNTT2020(d=sd["fc.0.weight"].shape[0] if "fc.0.weight" in sd else 2048)
+
     if avid is not None:
-        sd = avid_audio_state(load_checkpoint_file(avid), str(avid))
-        if check:
-            apply_state(AVIDAudioEncoder(64), sd, f"{avid} (audio_model)")
-        tensors.update({f"audio_avid.{k}": v for k, v in sd.items()})
-        meta["audio_avid_source"] = Path(avid).name
-        meta["audio_avid_sha256"] = _sha256(Path(avid))
+        add("audio_avid", avid, avid_audio_state, lambda sd: AVIDAudioEncoder(64), "audio_model")
     if r3m is not None:
-        sd = r3m_vision_state(load_checkpoint_file(r3m), str(r3m))
-        if check:
-            apply_state(R3MVisionEncoder(64).convnet, sd, f"{r3m} (convnet)")
-        tensors.update({f"vision_r3m.{k}": v for k, v in sd.items()})
-        meta["vision_r3m_source"] = Path(r3m).name
-        meta["vision_r3m_sha256"] = _sha256(Path(r3m))
+        add("vision_r3m", r3m, r3m_vision_state, lambda sd: R3MVisionEncoder(64).convnet, "convnet")
     if byola is not None:
-        sd = byola_state(load_checkpoint_file(byola), str(byola))
-        if check:
-            d = sd["fc.0.weight"].shape[0] if "fc.0.weight" in sd else 2048
-            apply_state(ByolaNTT2020(d=d), sd, f"{byola} (AudioNTT2020)")
-        tensors.update({f"audio_byola.{k}": v for k, v in sd.items()})
-        meta["audio_byola_source"] = Path(byola).name
+        add("audio_byola", byola, byola_state, byola_model, "AudioNTT2020", sha=False)
     out_p = Path(out)
     out_p.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_p.with_name(out_p.name + ".partial")

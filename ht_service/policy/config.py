@@ -11,7 +11,7 @@ import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Self
 
 from ht_service.imaging import ImageSpec
 
@@ -50,8 +50,27 @@ def _to_dict(obj) -> dict[str, Any]:
     return out
 
 
+class _ConfigMixin:
+    """What every config shares: a preset by name and the JSON-able dict round trip."""
+
+    @classmethod
+    def named(cls, name: str, **overrides: Any) -> Self:
+        if name == "paper":
+            return cls.paper(**overrides)
+        if name == "tiny":
+            return cls.tiny(**overrides)
+        raise ValueError(f"config name must be 'paper' or 'tiny', got {name!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return _to_dict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Self:
+        return _from_dict(cls, d)
+
+
 @dataclass(frozen=True)
-class ModelConfig:
+class ModelConfig(_ConfigMixin):
     """The policy network and its inputs."""
 
     variant: str = "avid"
@@ -185,19 +204,12 @@ class ModelConfig:
     def replace(self, **changes: Any) -> ModelConfig:
         return dataclasses.replace(self, **changes)
 
-    def to_dict(self) -> dict[str, Any]:
-        return _to_dict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
-        return _from_dict(cls, d)
-
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(_ConfigMixin):
     """Behaviour-cloning recipe. Defaults are the paper's."""
 
     batch_size: int = 64
@@ -248,24 +260,9 @@ class TrainConfig:
         base.update(overrides)
         return cls(**base)
 
-    @classmethod
-    def named(cls, name: str, **overrides: Any) -> TrainConfig:
-        if name == "paper":
-            return cls.paper(**overrides)
-        if name == "tiny":
-            return cls.tiny(**overrides)
-        raise ValueError(f"config name must be 'paper' or 'tiny', got {name!r}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return _to_dict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-        return _from_dict(cls, d)
-
 
 @dataclass(frozen=True)
-class ByolConfig:
+class ByolConfig(_ConfigMixin):
     """BYOL-A in-domain pre-training. Defaults: BYOL-A v1 (and the paper's batch 1024)."""
 
     epochs: int = 100
@@ -301,18 +298,3 @@ class ByolConfig:
         )  # fmt: skip
         base.update(overrides)
         return cls(**base)
-
-    @classmethod
-    def named(cls, name: str, **overrides: Any) -> ByolConfig:
-        if name == "paper":
-            return cls.paper(**overrides)
-        if name == "tiny":
-            return cls.tiny(**overrides)
-        raise ValueError(f"config name must be 'paper' or 'tiny', got {name!r}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return _to_dict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> ByolConfig:
-        return _from_dict(cls, d)

@@ -99,13 +99,21 @@ def _parse_msgpack(body: bytes, limit: int, max_pixels: int, n_frames: int) -> d
         if channels is None:
             raise InputError("channel_mask", "given without audio")
         mask = check_channel_mask(msg.get("channel_mask"), channels)
+    return _parsed(msg, samples, rate, frames, mask)
+
+
+def _parsed(
+    meta: dict[str, Any], samples: np.ndarray | None, rate: int, frames: list[Any], mask: Any
+) -> dict[str, Any]:
+    """The parsed request both body forms (JSON/msgpack, multipart) come to; ``meta`` holds the
+    optional fields (``audio_end_sample``, ``observation_time``, ``request_id``)."""
     return {
-        "samples": _cut_audio(samples, msg),
+        "samples": _cut_audio(samples, meta),
         "rate": rate,
         "frames": frames,
         "channel_mask": mask,
-        "observation_time": opt_float(msg, "observation_time"),
-        "request_id": check_request_id(msg.get("request_id")),
+        "observation_time": opt_float(meta, "observation_time"),
+        "request_id": check_request_id(meta.get("request_id")),
     }
 
 
@@ -175,14 +183,7 @@ async def _parse_multipart(
         else:
             frames.append(check_image(data, max_pixels, f"frame{i}"))
     mask = check_channel_mask(meta.get("channel_mask"), channels)
-    return {
-        "samples": _cut_audio(samples, meta),
-        "rate": rate,
-        "frames": frames,
-        "channel_mask": mask,
-        "observation_time": opt_float(meta, "observation_time"),
-        "request_id": check_request_id(meta.get("request_id")),
-    }
+    return _parsed(meta, samples, rate, frames, mask)
 
 
 def _wants_msgpack(accept: str, media: str) -> bool:

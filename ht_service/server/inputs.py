@@ -6,8 +6,10 @@ answers a 4xx JSON error and the WebSocket side a close code with a reason.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import math
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -159,6 +161,14 @@ def decode_image(v: Any, max_pixels: int, key: str = "frame") -> np.ndarray:
         if v.shape[0] == 0 or v.shape[1] == 0:
             raise InputError(key, f"empty image {v.shape}")
         return v
+    with _opened_image(v, max_pixels, key) as (_, im):
+        return np.asarray(im.convert("RGB"), dtype=np.uint8)
+
+
+@contextlib.contextmanager
+def _opened_image(v: Any, max_pixels: int, key: str) -> Iterator[tuple[bytes, Any]]:
+    """Image bytes opened with PIL, the pixel count checked from the header; a PIL error in
+    the block (the header or the decode) becomes an :class:`InputError` for ``key``."""
     if not isinstance(v, (bytes, bytearray, memoryview)):
         raise InputError(key, f"must be image bytes or a uint8 array, got {type(v).__name__}")
     from PIL import Image, UnidentifiedImageError
@@ -169,12 +179,11 @@ def decode_image(v: Any, max_pixels: int, key: str = "frame") -> np.ndarray:
             w, h = im.size
             if w * h > max_pixels:
                 raise InputError(key, f"{w}x{h} exceeds {max_pixels} pixels", 413, "too_large")
-            rgb = np.asarray(im.convert("RGB"), dtype=np.uint8)
+            yield data, im
     except InputError:
         raise
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
         raise InputError(key, f"is not a decodable image ({len(data)} bytes): {exc}") from None
-    return rgb
 
 
 def check_image(v: Any, max_pixels: int, key: str = "frame") -> Any:
@@ -182,19 +191,8 @@ def check_image(v: Any, max_pixels: int, key: str = "frame") -> Any:
     from its header. The full decode (:func:`decode_image`) happens later, in a worker."""
     if isinstance(v, np.ndarray):
         return decode_image(v, max_pixels, key)  # arrays need no decoding
-    if not isinstance(v, (bytes, bytearray, memoryview)):
-        raise InputError(key, f"must be image bytes or a uint8 array, got {type(v).__name__}")
-    from PIL import Image, UnidentifiedImageError
-
-    data = bytes(v)
-    try:
-        with Image.open(io.BytesIO(data)) as im:
-            w, h = im.size
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
-        raise InputError(key, f"is not a decodable image ({len(data)} bytes): {exc}") from None
-    if w * h > max_pixels:
-        raise InputError(key, f"{w}x{h} exceeds {max_pixels} pixels", 413, "too_large")
-    return data
+    with _opened_image(v, max_pixels, key) as (data, _):
+        return data
 
 
 def frames_list(v: Any, n: int, max_pixels: int, key: str = "frames") -> list[Any]:

@@ -8,6 +8,7 @@ import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Any
 
 __all__ = ["Settings", "bind_is_loopback", "detect_bind_host"]
 
@@ -24,24 +25,23 @@ def _bool(name: str, raw: str) -> bool:
     raise ValueError(f"{name} must be 0/1 (or true/false), got {raw!r}")
 
 
-def _int(name: str, raw: str, lo: int, hi: int) -> int:
+def _ranged(name: str, raw: str, lo: float, hi: float, cast: type, what: str) -> Any:
+    """``raw`` parsed by ``cast`` and checked to lie in ``lo..hi``; ``what`` names the type."""
     try:
-        v = int(raw.strip())
+        v = cast(raw.strip())
     except ValueError:
-        raise ValueError(f"{name} must be an integer, got {raw!r}") from None
+        raise ValueError(f"{name} must be {what}, got {raw!r}") from None
     if not lo <= v <= hi:
         raise ValueError(f"{name} must be in {lo}..{hi}, got {v}")
     return v
+
+
+def _int(name: str, raw: str, lo: int, hi: int) -> int:
+    return _ranged(name, raw, lo, hi, int, "an integer")
 
 
 def _float(name: str, raw: str, lo: float, hi: float) -> float:
-    try:
-        v = float(raw.strip())
-    except ValueError:
-        raise ValueError(f"{name} must be a number, got {raw!r}") from None
-    if not lo <= v <= hi:
-        raise ValueError(f"{name} must be in {lo}..{hi}, got {v}")
-    return v
+    return _ranged(name, raw, lo, hi, float, "a number")
 
 
 @dataclass(frozen=True)

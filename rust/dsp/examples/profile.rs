@@ -152,12 +152,18 @@ fn main() {
     let fin = med(&mut || e.finalize(&mut out));
     println!("finalize 200 x 128 (median): {fin:.1} us");
     let _ = cfg;
-    let power: Vec<f32> = (0..513).map(|i| ((i * 7919) % 1000) as f32 / 1000.0).collect();
+    let mut power: Vec<f32> = (0..513).map(|i| ((i * 7919) % 1000) as f32 / 1000.0).collect();
+    power.resize(e.bank.power_len(), 0.0);
     let mut bands = vec![0.0f32; 128];
     let b = med(&mut || {
         for _ in 0..200 {
-            e.bank.apply(std::hint::black_box(&power), &mut bands);
+            unsafe { apply512(&e.bank, std::hint::black_box(&power), &mut bands) };
         }
     });
     println!("200 bank.apply (median): {b:.1} us; {} weights", e.bank.weights.len());
+}
+
+#[target_feature(enable = "avx512f")]
+unsafe fn apply512(b: &ht_dsp::spectrum::SparseBank, p: &[f32], o: &mut [f32]) {
+    b.apply(p, o)
 }

@@ -145,11 +145,31 @@ impl ResampleKernel {
     /// input split into its `orig` polyphase components), which vectorises.
     pub fn compute_groups(&self, x: &[f32], x_start: i64, k0: i64, k1: i64, out: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2 (checked above). The AVX2 build does the same
-            // IEEE operations in the same order (no FMA), so results are bit-identical.
-            return unsafe { self.compute_groups_avx2(x, x_start, k0, k1, out) };
+        {
+            if std::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU supports AVX-512F (checked above); same IEEE operations in
+                // the same order (no FMA), so results are bit-identical to the other builds.
+                return unsafe { self.compute_groups_avx512(x, x_start, k0, k1, out) };
+            }
+            if std::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports AVX2 (checked above). The AVX2 build does the same
+                // IEEE operations in the same order (no FMA), so results are bit-identical.
+                return unsafe { self.compute_groups_avx2(x, x_start, k0, k1, out) };
+            }
         }
+        self.compute_groups_impl(x, x_start, k0, k1, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn compute_groups_avx512(
+        &self,
+        x: &[f32],
+        x_start: i64,
+        k0: i64,
+        k1: i64,
+        out: &mut [f32],
+    ) {
         self.compute_groups_impl(x, x_start, k0, k1, out)
     }
 
@@ -222,17 +242,17 @@ impl ResampleKernel {
                         .iter()
                         .map(|&(r, q, h)| (r * clen + q, h)),
                 );
+                // 128 or 64 outputs (8 vector registers of independent sums) hide the add
+                // latency; then 16, then one at a time. Every output sees the same operations in the same order.
                 let mut i0 = 0;
+                while i0 + 128 <= ng {
+                    i0 = block_sums::<128>(&comps, &offs, i0, &mut acc);
+                }
+                while i0 + 64 <= ng {
+                    i0 = block_sums::<64>(&comps, &offs, i0, &mut acc);
+                }
                 while i0 + 16 <= ng {
-                    let mut a = [0.0f32; 16];
-                    for &(o, hj) in &offs {
-                        let c = &comps[o + i0..o + i0 + 16];
-                        for l in 0..16 {
-                            a[l] += hj * c[l];
-                        }
-                    }
-                    acc[i0..i0 + 16].copy_from_slice(&a);
-                    i0 += 16;
+                    i0 = block_sums::<16>(&comps, &offs, i0, &mut acc);
                 }
                 for (i, slot) in acc.iter_mut().enumerate().skip(i0) {
                     let mut a = 0.0f32;
@@ -252,6 +272,26 @@ impl ResampleKernel {
             k += ng as i64;
         }
     }
+}
+
+/// `acc[i0..i0 + B] = sum over taps (o, h) of h * comps[o + i..]`, taps in order; returns
+/// `i0 + B`.
+#[inline(always)]
+fn block_sums<const B: usize>(
+    comps: &[f32],
+    offs: &[(usize, f32)],
+    i0: usize,
+    acc: &mut [f32],
+) -> usize {
+    let mut a = [0.0f32; B];
+    for &(o, hj) in offs {
+        let c: &[f32; B] = comps[o + i0..o + i0 + B].try_into().unwrap();
+        for l in 0..B {
+            a[l] += hj * c[l];
+        }
+    }
+    acc[i0..i0 + B].copy_from_slice(&a);
+    i0 + B
 }
 
 /// Writes component `r` of `src` (every `O`-th sample from `r`) to `dst[r * clen..]`.

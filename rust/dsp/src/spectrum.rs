@@ -2,8 +2,8 @@
 
 use std::sync::Arc;
 
-use realfft::num_complex::Complex;
-use realfft::{RealFftPlanner, RealToComplex};
+use rustfft::num_complex::Complex;
+use rustfft::{Fft, FftPlanner};
 
 use crate::error::{DspError, Result};
 
@@ -288,6 +288,24 @@ pub struct SparseBank {
     /// (first bin, offset into `weights`, number of weights) per band.
     pub bands: Vec<(usize, usize, usize)>,
     pub weights: Vec<f32>,
+    /// The same bands with their weights zero-padded to a length class (4 or a multiple of 8),
+    /// so that each dot product is a fixed-length vector loop: (first bin, offset into
+    /// `padded`) per band.
+    starts: Vec<(usize, usize)>,
+    padded: Vec<f32>,
+    /// Runs of consecutive bands that share a padded length: (length, first band, end band).
+    runs: Vec<(usize, usize, usize)>,
+    /// Power values `apply` may read: `n_fft / 2 + 1` plus the padding's overhang.
+    power_len: usize,
+}
+
+/// Padded length class of a band of `len` weights.
+fn padded_len(len: usize) -> usize {
+    if len <= 4 {
+        4
+    } else {
+        len.div_ceil(8) * 8
+    }
 }
 
 impl SparseBank {
@@ -347,37 +365,99 @@ impl SparseBank {
                 }
             }
         }
-        SparseBank { bands, weights }
+        let mut starts = Vec::with_capacity(bands.len());
+        let mut padded = Vec::new();
+        let mut runs: Vec<(usize, usize, usize)> = Vec::new();
+        let mut power_len = n_freqs;
+        for (i, &(start, off, len)) in bands.iter().enumerate() {
+            let l = padded_len(len);
+            starts.push((start, padded.len()));
+            padded.extend_from_slice(&weights[off..off + len]);
+            padded.resize(padded.len() + l - len, 0.0);
+            power_len = power_len.max(start + l);
+            match runs.last_mut() {
+                Some(r) if r.0 == l => r.2 = i + 1,
+                _ => runs.push((l, i, i + 1)),
+            }
+        }
+        SparseBank {
+            bands,
+            weights,
+            starts,
+            padded,
+            runs,
+            power_len,
+        }
+    }
+
+    /// Length of the power buffer `apply` reads (values past `n_fft / 2 + 1` must be zeros).
+    pub fn power_len(&self) -> usize {
+        self.power_len
+    }
+
+    /// `out[i] = sum_k w[i][k] * power[k]` over each band's (padded) bins, in a fixed order.
+    #[inline(always)]
+    pub fn apply(&self, power: &[f32], out: &mut [f32]) {
+        assert!(power.len() >= self.power_len && out.len() >= self.starts.len());
+        for &(l, a, b) in &self.runs {
+            let (starts, out) = (&self.starts[a..b], &mut out[a..b]);
+            match l {
+                4 => self.run4(power, starts, out),
+                8 => self.run8::<1>(power, starts, out),
+                16 => self.run8::<2>(power, starts, out),
+                24 => self.run8::<3>(power, starts, out),
+                32 => self.run8::<4>(power, starts, out),
+                _ => {
+                    for (o, &(s, off)) in out.iter_mut().zip(starts) {
+                        *o = dot8(&power[s..s + l], &self.padded[off..off + l]);
+                    }
+                }
+            }
+        }
     }
 
     #[inline(always)]
-    pub fn apply(&self, power: &[f32], out: &mut [f32]) {
-        for (o, &(start, off, len)) in out.iter_mut().zip(&self.bands) {
-            let p = &power[start..start + len];
-            let w = &self.weights[off..off + len];
-            // Four partial sums in a fixed pattern: vectorises, and stays deterministic.
-            let mut acc = [0.0f32; 4];
-            let mut pc = p.chunks_exact(4);
-            let mut wc = w.chunks_exact(4);
-            for (pp, ww) in (&mut pc).zip(&mut wc) {
-                for l in 0..4 {
-                    acc[l] += pp[l] * ww[l];
-                }
-            }
-            let mut tail = 0.0f32;
-            for (a, b) in pc.remainder().iter().zip(wc.remainder()) {
-                tail += a * b;
-            }
-            *o = ((acc[0] + acc[2]) + (acc[1] + acc[3])) + tail;
+    fn run4(&self, power: &[f32], starts: &[(usize, usize)], out: &mut [f32]) {
+        for (o, &(s, off)) in out.iter_mut().zip(starts) {
+            let p: &[f32; 4] = power[s..s + 4].try_into().unwrap();
+            let w: &[f32; 4] = self.padded[off..off + 4].try_into().unwrap();
+            *o = (p[0] * w[0] + p[2] * w[2]) + (p[1] * w[1] + p[3] * w[3]);
+        }
+    }
+
+    #[inline(always)]
+    fn run8<const C: usize>(&self, power: &[f32], starts: &[(usize, usize)], out: &mut [f32]) {
+        for (o, &(s, off)) in out.iter_mut().zip(starts) {
+            *o = dot8(&power[s..s + 8 * C], &self.padded[off..off + 8 * C]);
         }
     }
 }
 
+/// Dot product of two equal slices whose length is a multiple of 8: eight lane sums, then a
+/// fixed reduction (vectorises, and stays deterministic).
+#[inline(always)]
+fn dot8(p: &[f32], w: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    for (pp, ww) in p.chunks_exact(8).zip(w.chunks_exact(8)) {
+        for l in 0..8 {
+            acc[l] += pp[l] * ww[l];
+        }
+    }
+    ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
+}
+
 /// The precomputed parts of a config: window, FFT plan, filterbank. Shared between threads.
+///
+/// The real FFT of `n_fft` samples is a complex FFT of `n_fft / 2` (even samples as real
+/// parts, odd as imaginary), split into the two half-length spectra afterwards; the split is
+/// fused with the power computation.
 pub struct Engine {
     pub cfg: SpecConfig,
     window: Vec<f64>,
-    fft: Arc<dyn RealToComplex<f64>>,
+    fft: Arc<dyn Fft<f64>>,
+    /// `exp(-2 pi i k / n_fft)` for k = 1..=(n_fft/2 - 1)/2, real and imaginary parts.
+    tw_re: Vec<f64>,
+    tw_im: Vec<f64>,
     pub bank: SparseBank,
     db_offset: f64,
     norm_mean: Vec<f32>,
@@ -386,8 +466,7 @@ pub struct Engine {
 
 /// Per-thread scratch space for one frame.
 pub struct Worker {
-    buf: Vec<f64>,
-    spec: Vec<Complex<f64>>,
+    z: Vec<Complex<f64>>,
     scratch: Vec<Complex<f64>>,
     power: Vec<f32>,
     bands: Vec<f32>,
@@ -409,7 +488,15 @@ impl Engine {
             let phase = 2.0 * std::f64::consts::PI * i as f64 / cfg.win_length as f64;
             window[left + i] = 0.5 - 0.5 * phase.cos();
         }
-        let fft = RealFftPlanner::<f64>::new().plan_fft_forward(cfg.n_fft);
+        let half = cfg.n_fft / 2;
+        let fft = FftPlanner::<f64>::new().plan_fft_forward(half);
+        let pairs = (half - 1) / 2;
+        let (tw_re, tw_im) = (1..=pairs)
+            .map(|k| {
+                let a = -2.0 * std::f64::consts::PI * k as f64 / cfg.n_fft as f64;
+                (a.cos(), a.sin())
+            })
+            .unzip();
         let bank = SparseBank::build(&cfg);
         let db_offset = match cfg.compression {
             Compression::Db {
@@ -425,6 +512,8 @@ impl Engine {
             cfg,
             window,
             fft,
+            tw_re,
+            tw_im,
             bank,
             db_offset,
             norm_mean,
@@ -438,10 +527,9 @@ impl Engine {
 
     pub fn worker(&self) -> Worker {
         Worker {
-            buf: self.fft.make_input_vec(),
-            spec: self.fft.make_output_vec(),
-            scratch: self.fft.make_scratch_vec(),
-            power: vec![0.0; self.cfg.n_fft / 2 + 1],
+            z: vec![Complex::new(0.0, 0.0); self.cfg.n_fft / 2],
+            scratch: vec![Complex::new(0.0, 0.0); self.fft.get_inplace_scratch_len()],
+            power: vec![0.0; self.bank.power_len()],
             bands: vec![0.0; self.n_bins()],
             padded: Vec::new(),
         }
@@ -450,11 +538,24 @@ impl Engine {
     /// Features of one frame (n_fft samples), before the window-wide clamp and normalisation.
     pub fn frame(&self, w: &mut Worker, input: &[f32], out: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2 (checked above). The AVX2 build does the same
-            // IEEE operations in the same order (no FMA), so results are bit-identical.
-            return unsafe { self.frame_avx2(w, input, out) };
+        {
+            if std::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU supports AVX-512F (checked above); same IEEE operations in
+                // the same order (no FMA), so results are bit-identical to the other builds.
+                return unsafe { self.frame_avx512(w, input, out) };
+            }
+            if std::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports AVX2 (checked above). The AVX2 build does the same
+                // IEEE operations in the same order (no FMA), so results are bit-identical.
+                return unsafe { self.frame_avx2(w, input, out) };
+            }
         }
+        self.frame_impl(w, input, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn frame_avx512(&self, w: &mut Worker, input: &[f32], out: &mut [f32]) {
         self.frame_impl(w, input, out)
     }
 
@@ -466,19 +567,48 @@ impl Engine {
 
     #[inline(always)]
     fn frame_impl(&self, w: &mut Worker, input: &[f32], out: &mut [f32]) {
-        for ((b, x), win) in w.buf.iter_mut().zip(input).zip(&self.window) {
-            *b = *x as f64 * win;
-        }
-        if self
-            .fft
-            .process_with_scratch(&mut w.buf, &mut w.spec, &mut w.scratch)
-            .is_err()
+        // Windowed samples, packed in pairs as complex values.
+        for ((z, x), win) in w
+            .z
+            .iter_mut()
+            .zip(input.chunks_exact(2))
+            .zip(self.window.chunks_exact(2))
         {
-            out.fill(f32::NAN);
-            return;
+            *z = Complex::new(x[0] as f64 * win[0], x[1] as f64 * win[1]);
         }
-        for (p, c) in w.power.iter_mut().zip(&w.spec) {
-            *p = (c.re * c.re + c.im * c.im) as f32;
+        self.fft.process_with_scratch(&mut w.z, &mut w.scratch);
+        // Split: with a = Z[k], b = conj(Z[m - k]), the spectra of the even and odd samples
+        // are e = (a + b) / 2 and o = (a - b) / 2i, and X[k] = e + W^k o,
+        // X[m - k] = conj(e - W^k o). Computed at twice the size, the powers scaled by 1/4.
+        // Clamped so that a zero padding weight in the bank never meets an infinity.
+        let m = self.cfg.n_fft / 2;
+        let z = &w.z;
+        let p = &mut w.power;
+        let sq = |v: f64| (v as f32).min(f32::MAX);
+        p[0] = sq((z[0].re + z[0].im) * (z[0].re + z[0].im));
+        p[m] = sq((z[0].re - z[0].im) * (z[0].re - z[0].im));
+        if m % 2 == 0 && m >= 2 {
+            let c = z[m / 2];
+            p[m / 2] = sq(c.re * c.re + c.im * c.im);
+        }
+        let h = self.tw_re.len();
+        let (p_lo, p_hi) = p[..m].split_at_mut(m - h);
+        let p_lo = &mut p_lo[1..=h];
+        let z_lo = &z[1..=h];
+        let z_hi = &z[m - h..m];
+        for i in 0..h {
+            let a = z_lo[i];
+            let b = z_hi[h - 1 - i];
+            // e2 = 2e = a + conj(b); o2 = 2o = -i (a - conj(b)).
+            let (e_re, e_im) = (a.re + b.re, a.im - b.im);
+            let (o_re, o_im) = (a.im + b.im, b.re - a.re);
+            let (wr, wi) = (self.tw_re[i], self.tw_im[i]);
+            let t_re = wr * o_re - wi * o_im;
+            let t_im = wr * o_im + wi * o_re;
+            let (u_re, u_im) = (e_re + t_re, e_im + t_im);
+            let (v_re, v_im) = (e_re - t_re, e_im - t_im);
+            p_lo[i] = sq(0.25 * (u_re * u_re + u_im * u_im));
+            p_hi[h - 1 - i] = sq(0.25 * (v_re * v_re + v_im * v_im));
         }
         self.bank.apply(&w.power, &mut w.bands);
         match self.cfg.compression {
@@ -683,7 +813,8 @@ mod tests {
         c.filterbank = Filterbank::AvidPairs;
         let bank = SparseBank::build(&c);
         assert_eq!(bank.bands.len(), 257);
-        let power: Vec<f32> = (0..513).map(|i| i as f32).collect();
+        let mut power: Vec<f32> = (0..513).map(|i| i as f32).collect();
+        power.resize(bank.power_len(), 0.0);
         let mut out = vec![0.0f32; 257];
         bank.apply(&power, &mut out);
         assert_eq!(out[0], 0.0);
