@@ -303,6 +303,9 @@ def test_stream_waits_briefly_for_the_latency_audio_then_clamps(server, bundle, 
             for msg in msgs:
                 await ws.send(wire.pack(msg))
             await ws.send(wire.pack({"type": "act", "request_id": 1, "observation_time": t}))
+            # the rest follows a moment later (well inside the server's wait): sent at once, the
+            # server could read it before its chunk task even starts, and then need no wait
+            await asyncio.sleep(0.05)
             for msg in later:  # arrives within the wait
                 await ws.send(wire.pack(msg))
             waited = wire.unpack(await asyncio.wait_for(ws.recv(), 20))

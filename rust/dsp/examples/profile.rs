@@ -44,6 +44,7 @@ fn main() {
     println!("frame (best of 400 x 50): {:.3} us", best * 1e6);
     {
         use realfft::RealFftPlanner;
+        use realfft::RealToComplex;
         let fft = RealFftPlanner::<f64>::new().plan_fft_forward(1024);
         let (mut a, mut b, mut s) = (
             fft.make_input_vec(),
