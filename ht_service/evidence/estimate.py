@@ -3,8 +3,9 @@
 
 Unit costs come from OUT/timings.jsonl: demonstrations (a fixed start-up cost plus seconds per
 episode, by least squares over the demos items), training (per-epoch seconds per training
-sample from the runs' own metrics, plus a start-up/data-loading cost fitted against the number of
-samples), BYOL-A (seconds per window-epoch), export, server start-up, rollouts (wall seconds per
+sample from the runs' own metrics, the median over runs, plus a start-up/data-loading cost
+fitted against the number of samples), BYOL-A (seconds per window-epoch, start-up included: an
+overestimate), export, server start-up, rollouts (wall seconds per
 simulated second) and t-SNE. The target preset's counts (episodes, samples, epochs, rollouts) are
 then multiplied out. Rollouts are counted at the task's full time limit (an upper bound: a
 successful rollout ends early) and training at the preset's maximum epochs (early stopping can
@@ -66,15 +67,20 @@ def unit_costs(out: str | Path, basis: str = "wall") -> dict[str, Any]:
     d_a, d_b = _fit([r["episodes"] for r in demos], [r[col] for r in demos])
     steps = [(r["steps"], r["episodes"]) for r in demos if r.get("steps")]
     trains = [r for r in by["train"] if r.get("n_train_samples") and r.get("epoch_s")]
-    epoch_work = sum(r["n_train_samples"] * len(r["epoch_s"]) for r in trains)
-    epoch_time = sum(sum(r["epoch_s"]) * scale(r) for r in trains)
-    per_sample_epoch = epoch_time / epoch_work if epoch_work else 0.0
+    # the median over runs of each run's per-sample epoch time: on a shared machine single
+    # runs are slowed several-fold by other jobs' bursts, and the median is robust to that
+    rates = [
+        sum(r["epoch_s"]) * scale(r) / (r["n_train_samples"] * len(r["epoch_s"])) for r in trains
+    ]
+    per_sample_epoch = float(np.median(rates)) if rates else 0.0
     o_a, o_b = _fit(
         [r["n_train_samples"] for r in trains],
         [max(0.0, r[col] - sum(r["epoch_s"]) * scale(r)) for r in trains],
     )
     by_rows = [r for r in by["byola"] if r.get("windows") and r.get("epochs")]
-    b_a, b_b = _fit([r["windows"] * r["epochs"] for r in by_rows], [r[col] for r in by_rows])
+    # a ratio, start-up included: two noisy points are too few for a line
+    work = sum(r["windows"] * r["epochs"] for r in by_rows)
+    b_a, b_b = 0.0, (sum(r[col] for r in by_rows) / work if work else 0.0)
 
     def mean(stage: str) -> float:
         rows = by[stage]

@@ -703,9 +703,10 @@ def _estimate_section(out: Path) -> list[str]:
         f"`ht evidence estimate` from this run's stage timings, for "
         f"{first['counts']['models']} models and {first['counts']['rollouts']} rollouts "
         "(upper bounds: full-length rollouts, maximum epochs), in minutes. *Wall*: as measured "
-        f"here, on 2 cores shared with other jobs (mean load average {load_text}). *CPU*: the "
-        "CPU seconds the processes used, which is what an otherwise idle machine needs with "
-        "one core busy at a time. 'Step stride 10' assumes `ht train` sampled every 10th "
+        f"here, on 2 cores shared with other jobs (mean 1-minute load average {load_text}, this "
+        "run's own processes included). *CPU*: the CPU seconds the processes used (torch and "
+        "the server use both cores at times, so it can exceed the wall time; it is what one "
+        "otherwise idle core would need). 'Step stride 10' assumes `ht train` sampled every 10th "
         "control step (it does not offer that yet; docs/evidence.md).",
         "",
         _md_table(["stage", *cols], rows),

@@ -44,7 +44,6 @@ fn main() {
     println!("frame (best of 400 x 50): {:.3} us", best * 1e6);
     {
         use realfft::RealFftPlanner;
-        use realfft::RealToComplex;
         let fft = RealFftPlanner::<f64>::new().plan_fft_forward(1024);
         let (mut a, mut b, mut s) = (
             fft.make_input_vec(),
@@ -153,7 +152,9 @@ fn main() {
     let fin = med(&mut || e.finalize(&mut out));
     println!("finalize 200 x 128 (median): {fin:.1} us");
     let _ = cfg;
-    let mut power: Vec<f32> = (0..513).map(|i| ((i * 7919) % 1000) as f32 / 1000.0).collect();
+    let mut power: Vec<f32> = (0..513)
+        .map(|i| ((i * 7919) % 1000) as f32 / 1000.0)
+        .collect();
     power.resize(e.bank.power_len(), 0.0);
     let mut bands = vec![0.0f32; 128];
     let b = med(&mut || {
@@ -161,7 +162,10 @@ fn main() {
             unsafe { apply512(&e.bank, std::hint::black_box(&power), &mut bands) };
         }
     });
-    println!("200 bank.apply (median): {b:.1} us; {} weights", e.bank.weights.len());
+    println!(
+        "200 bank.apply (median): {b:.1} us; {} weights",
+        e.bank.weights.len()
+    );
 }
 
 #[target_feature(enable = "avx512f")]

@@ -200,6 +200,23 @@ pub fn batch(
         let lo = lasts.iter().min().copied().unwrap_or(0) - t as i64 + 1;
         let hi = lasts.iter().max().copied().unwrap_or(0);
         let n_frames = (hi - lo + 1) as usize;
+        if ends.len() == 1 {
+            // One window: its frames are exactly the output rows.
+            par_rows(
+                out,
+                f,
+                threads,
+                || engine.worker(),
+                |wk, first, rows| {
+                    for (j, dst) in rows.chunks_exact_mut(f).enumerate() {
+                        let a = ((lo + (first + j) as i64) * hop - base) as usize;
+                        engine.frame(wk, &model[a..a + cfg.n_fft], dst);
+                    }
+                },
+            );
+            engine.finalize(out);
+            return Ok(());
+        }
         let mut needed = vec![false; n_frames];
         for &l in &lasts {
             let a = (l - t as i64 + 1 - lo) as usize;

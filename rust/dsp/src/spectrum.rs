@@ -433,6 +433,24 @@ impl SparseBank {
     }
 }
 
+/// Powers `(|X[k]|^2, |X[m - k]|^2)` of the real FFT from `a = Z[k]`, `b = Z[m - k]` of the
+/// half-length complex FFT and the twiddle `W^k = wr + i wi`: with the even- and odd-sample
+/// spectra `e = (a + conj b) / 2` and `o = (a - conj b) / 2i`, `X[k] = e + W^k o` and
+/// `X[m - k] = conj(e - W^k o)` (computed at twice the size, so the powers are scaled by 1/4).
+#[inline(always)]
+fn split_pair(a: Complex<f64>, b: Complex<f64>, wr: f64, wi: f64) -> (f64, f64) {
+    let (e_re, e_im) = (a.re + b.re, a.im - b.im);
+    let (o_re, o_im) = (a.im + b.im, b.re - a.re);
+    let t_re = wr * o_re - wi * o_im;
+    let t_im = wr * o_im + wi * o_re;
+    let (u_re, u_im) = (e_re + t_re, e_im + t_im);
+    let (v_re, v_im) = (e_re - t_re, e_im - t_im);
+    (
+        0.25 * (u_re * u_re + u_im * u_im),
+        0.25 * (v_re * v_re + v_im * v_im),
+    )
+}
+
 /// Dot product of two equal slices whose length is a multiple of 8: eight lane sums, then a
 /// fixed reduction (vectorises, and stays deterministic).
 #[inline(always)]
@@ -567,27 +585,24 @@ impl Engine {
 
     #[inline(always)]
     fn frame_impl(&self, w: &mut Worker, input: &[f32], out: &mut [f32]) {
-        // Windowed samples, packed in pairs as complex values.
-        for ((z, x), win) in w
-            .z
-            .iter_mut()
-            .zip(input.chunks_exact(2))
-            .zip(self.window.chunks_exact(2))
-        {
-            *z = Complex::new(x[0] as f64 * win[0], x[1] as f64 * win[1]);
+        // Windowed samples, packed in pairs as complex values (even samples the real parts).
+        let n = 2 * w.z.len();
+        // SAFETY: `Complex<f64>` is `#[repr(C)]` { re, im }, so `z` is `n` contiguous f64
+        // values; the view lives only for this loop, while `w.z` is borrowed mutably.
+        let flat = unsafe { std::slice::from_raw_parts_mut(w.z.as_mut_ptr() as *mut f64, n) };
+        for ((b, x), win) in flat.iter_mut().zip(input).zip(&self.window) {
+            *b = *x as f64 * win;
         }
         self.fft.process_with_scratch(&mut w.z, &mut w.scratch);
-        // Split: with a = Z[k], b = conj(Z[m - k]), the spectra of the even and odd samples
-        // are e = (a + b) / 2 and o = (a - b) / 2i, and X[k] = e + W^k o,
-        // X[m - k] = conj(e - W^k o). Computed at twice the size, the powers scaled by 1/4.
-        // Clamped so that a zero padding weight in the bank never meets an infinity.
+        // Split into the real FFT's powers (see `split_pair`), clamped so that a zero padding
+        // weight in the bank never meets an infinity.
         let m = self.cfg.n_fft / 2;
         let z = &w.z;
         let p = &mut w.power;
         let sq = |v: f64| (v as f32).min(f32::MAX);
         p[0] = sq((z[0].re + z[0].im) * (z[0].re + z[0].im));
         p[m] = sq((z[0].re - z[0].im) * (z[0].re - z[0].im));
-        if m % 2 == 0 && m >= 2 {
+        if m.is_multiple_of(2) && m >= 2 {
             let c = z[m / 2];
             p[m / 2] = sq(c.re * c.re + c.im * c.im);
         }
@@ -596,19 +611,46 @@ impl Engine {
         let p_lo = &mut p_lo[1..=h];
         let z_lo = &z[1..=h];
         let z_hi = &z[m - h..m];
-        for i in 0..h {
-            let a = z_lo[i];
-            let b = z_hi[h - 1 - i];
-            // e2 = 2e = a + conj(b); o2 = 2o = -i (a - conj(b)).
-            let (e_re, e_im) = (a.re + b.re, a.im - b.im);
-            let (o_re, o_im) = (a.im + b.im, b.re - a.re);
-            let (wr, wi) = (self.tw_re[i], self.tw_im[i]);
-            let t_re = wr * o_re - wi * o_im;
-            let t_im = wr * o_im + wi * o_re;
-            let (u_re, u_im) = (e_re + t_re, e_im + t_im);
-            let (v_re, v_im) = (e_re - t_re, e_im - t_im);
-            p_lo[i] = sq(0.25 * (u_re * u_re + u_im * u_im));
-            p_hi[h - 1 - i] = sq(0.25 * (v_re * v_re + v_im * v_im));
+        // Eight pairs at a time in lane arrays (the upper half read backwards), so that the
+        // arithmetic vectorises; then the remaining pairs one by one.
+        let q = h / 8 * 8;
+        for ((((zl, zh), (wr, wi)), pl), ph) in z_lo
+            .chunks_exact(8)
+            .zip(z_hi.rchunks_exact(8))
+            .zip(self.tw_re.chunks_exact(8).zip(self.tw_im.chunks_exact(8)))
+            .zip(p_lo.chunks_exact_mut(8))
+            .zip(p_hi.rchunks_exact_mut(8))
+        {
+            let (mut ar, mut ai, mut br, mut bi) = ([0.0f64; 8], [0.0f64; 8], [0.0; 8], [0.0; 8]);
+            for l in 0..8 {
+                ar[l] = zl[l].re;
+                ai[l] = zl[l].im;
+                br[l] = zh[7 - l].re;
+                bi[l] = zh[7 - l].im;
+            }
+            let (mut u, mut v) = ([0.0f64; 8], [0.0f64; 8]);
+            for l in 0..8 {
+                (u[l], v[l]) = split_pair(
+                    Complex::new(ar[l], ai[l]),
+                    Complex::new(br[l], bi[l]),
+                    wr[l],
+                    wi[l],
+                );
+            }
+            let (mut uf, mut vf) = ([0.0f32; 8], [0.0f32; 8]);
+            for l in 0..8 {
+                uf[l] = sq(u[l]);
+                vf[l] = sq(v[l]);
+            }
+            pl.copy_from_slice(&uf);
+            for l in 0..8 {
+                ph[7 - l] = vf[l];
+            }
+        }
+        for i in q..h {
+            let (u, v) = split_pair(z_lo[i], z_hi[h - 1 - i], self.tw_re[i], self.tw_im[i]);
+            p_lo[i] = sq(u);
+            p_hi[h - 1 - i] = sq(v);
         }
         self.bank.apply(&w.power, &mut w.bands);
         match self.cfg.compression {
@@ -639,7 +681,19 @@ impl Engine {
             top_db: Some(top), ..
         } = self.cfg.compression
         {
-            let peak = rows.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            // Eight running maxima (max is exact, so the lane split changes nothing).
+            let mut lanes = [f32::NEG_INFINITY; 8];
+            let mut chunks = rows.chunks_exact(8);
+            for c in &mut chunks {
+                for l in 0..8 {
+                    lanes[l] = lanes[l].max(c[l]);
+                }
+            }
+            let peak = chunks
+                .remainder()
+                .iter()
+                .chain(&lanes)
+                .fold(f32::NEG_INFINITY, |m, &v| m.max(v));
             let floor = peak - top;
             for v in rows.iter_mut() {
                 *v = v.max(floor);
@@ -718,6 +772,17 @@ mod tests {
         assert!(bank.weights.len() < 1200, "{} weights", bank.weights.len());
         let peak = bank.weights.iter().fold(0.0f32, |m, &w| m.max(w));
         assert!(peak <= 1.0 && peak > 0.9);
+        // The padded, length-classed apply equals the plain sparse sum.
+        let mut power: Vec<f32> = (0..513).map(|i| ((i * 37) % 101) as f32 + 0.5).collect();
+        power.resize(bank.power_len(), 0.0);
+        let mut out = vec![0.0f32; 128];
+        bank.apply(&power, &mut out);
+        for (i, &(start, off, len)) in bank.bands.iter().enumerate() {
+            let want: f64 = (0..len)
+                .map(|j| power[start + j] as f64 * bank.weights[off + j] as f64)
+                .sum();
+            assert!((out[i] as f64 - want).abs() <= 1e-5 * want, "band {i}");
+        }
     }
 
     #[test]
@@ -769,6 +834,43 @@ mod tests {
         );
         e.frame(&mut w, &[0.0; 1024], &mut out);
         assert!(out.iter().all(|&v| (v + 100.0).abs() < 1e-4));
+    }
+
+    #[test]
+    fn split_real_fft_power_matches_a_direct_dft() {
+        for n_fft in [2usize, 6, 8, 30, 64, 1024] {
+            let mut c = paper();
+            c.n_fft = n_fft;
+            c.win_length = n_fft;
+            c.filterbank = Filterbank::Mel {
+                n_mels: 4,
+                f_min: 0.0,
+                f_max: 8000.0,
+                scale: MelScale::Htk,
+                slaney_norm: false,
+            };
+            let e = Engine::new(c).unwrap();
+            let mut w = e.worker();
+            let x: Vec<f32> = (0..n_fft)
+                .map(|i| ((i * 7919 + 13) % 1000) as f32 / 500.0 - 1.0)
+                .collect();
+            let mut out = vec![0.0; 4];
+            e.frame(&mut w, &x, &mut out);
+            for k in 0..=n_fft / 2 {
+                let (mut re, mut im) = (0.0f64, 0.0f64);
+                for (i, &v) in x.iter().enumerate() {
+                    let a = -2.0 * std::f64::consts::PI * (k * i) as f64 / n_fft as f64;
+                    re += v as f64 * e.window[i] * a.cos();
+                    im += v as f64 * e.window[i] * a.sin();
+                }
+                let want = re * re + im * im;
+                let got = w.power[k] as f64;
+                assert!(
+                    (got - want).abs() <= 1e-6 * want + 1e-9,
+                    "n_fft={n_fft} bin {k}: {got} vs {want}"
+                );
+            }
+        }
     }
 
     #[test]
