@@ -126,7 +126,11 @@ def test_loss_falls_and_tiny_model_fits_with_audio(episodes: Path, tmp_path: Pat
     # without audio the phase cannot be known (the camera does not see the contact)
     vo_rows, _, vo_phase = _fit(episodes, tmp_path / "vo", "vision_only")
     assert vo_phase < phase - 0.15
-    assert vo_rows[-1]["val_loss"] > 2 * rows[-1]["val_loss"]
+    # on held-out episodes too: the best validation loss (the checkpoint training keeps) of the
+    # vision-only model stays well above the audio-visual one's
+    best = min(r["val_loss"] for r in rows)
+    vo_best = min(r["val_loss"] for r in vo_rows)
+    assert vo_best > 2 * best
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
@@ -139,6 +143,78 @@ def test_each_variant_trains_one_epoch(variant: str, episodes: Path, tmp_path: P
     saved = json.loads((tmp_path / variant / "normalization.json").read_text())
     assert (saved["audio_mean"] is None) == (variant == "vision_only")
     np.testing.assert_allclose(saved["action_std"], norm.action_std)
+
+
+def test_step_stride_samples_every_nth_step_with_full_targets(
+    episodes: Path, tmp_path: Path
+) -> None:
+    cfg = ModelConfig.tiny("vision_only")
+    data = [load_episode_data(episodes / f"ep_000{i}.h5", cfg, None) for i in range(2)]
+    n_steps = [e.n_steps for e in data]
+    assert n_steps == [40, 40]  # not a multiple of 3: the last sample is step 39
+    norm = compute_normalization(data, TCFG, None)
+    full = StepDataset(data, cfg, norm, TCFG)
+    strided = StepDataset(data, cfg, norm, TrainConfig.tiny(step_stride=3, aug_p=0.0))
+    assert len(full) == 80 and len(strided) == 2 * 14  # ceil(40 / 3) per episode
+    want = [(ei, t) for ei in range(2) for t in range(0, 40, 3)]
+    assert strided.index.tolist() == [list(p) for p in want]
+    assert strided.index[13].tolist() == [0, 39] and strided.index[14].tolist() == [1, 0]
+    # the H-step targets (and their masks past the end) are those of the same steps at stride 1
+    b = strided.batch(np.arange(len(strided)))
+    rows = np.array([ei * 40 + t for ei, t in want])
+    ref = full.batch(rows)
+    np.testing.assert_array_equal(b["target"].numpy(), ref["target"].numpy())
+    np.testing.assert_array_equal(b["mask"].numpy(), ref["mask"].numpy())
+    np.testing.assert_array_equal(b["images"].numpy(), ref["images"].numpy())
+    assert b["mask"][13].tolist() == [1, 0, 0, 0, 0, 0, 0, 0]  # step 39 of 40
+    # step 3's target runs over steps 3..10 (steps 4, 5 are not samples but are targets)
+    np.testing.assert_allclose(
+        b["target"][1].numpy(), norm.normalize_actions(data[0].actions[3:11]), rtol=1e-6
+    )
+    # training at stride 3: a third of the samples (train and validation), and the action
+    # statistics still come from every training step
+    tcfg = TrainConfig.tiny(epochs=1, batch_size=8, aug_p=0.0, num_threads=1, step_stride=3)
+    rec = train(episodes, tmp_path / "s3", cfg, tcfg, progress=False)
+    assert rec["epochs_completed"] == 1 and np.isfinite(rec["best_val_loss"])
+    assert (rec["step_stride"], rec["n_train_samples"], rec["n_val_samples"]) == (3, 3 * 14, 14)
+    assert rec["n_train_steps"] == 3 * 40
+    split = json.loads((tmp_path / "s3" / "config.json").read_text())
+    assert split["train"]["step_stride"] == 3
+    saved = json.loads((tmp_path / "s3" / "normalization.json").read_text())
+    all_steps = np.concatenate(
+        [load_episode_data(episodes / n, cfg, None).actions for n in split["split"]["train"]]
+    )
+    np.testing.assert_allclose(saved["action_mean"], all_steps.mean(axis=0), rtol=1e-9)
+    _, _, norm2 = load_run(tmp_path / "s3")
+    floor = np.asarray(tcfg.action_std_floor)
+    np.testing.assert_allclose(norm2.action_std, np.maximum(all_steps.std(axis=0), floor))
+    sampled = np.concatenate(
+        [load_episode_data(episodes / n, cfg, None).actions[::3] for n in split["split"]["train"]]
+    )
+    assert np.abs(sampled.mean(axis=0) - all_steps.mean(axis=0)).max() > 1e-5  # it would show
+
+
+def test_step_stride_config_and_cli(tmp_path: Path) -> None:
+    from ht_service.cli import build_parser
+    from ht_service.evidence.pipeline import trainer_supports
+
+    assert TrainConfig.paper().step_stride == 1  # every step: the paper recipe
+    tcfg = TrainConfig.tiny(step_stride=4)
+    back = TrainConfig.from_dict(json.loads(json.dumps(tcfg.to_dict())))
+    assert back == tcfg and back.step_stride == 4
+    old = tcfg.to_dict()
+    del old["step_stride"]  # a run folder written before the option: every step
+    assert TrainConfig.from_dict(old).step_stride == 1
+    for bad in (0, -2, 1.5, True, "3"):
+        with pytest.raises(ValueError, match=f"TrainConfig.step_stride must be a positive int, "
+                                             f"got {bad!r}".replace(".", r"\.")):  # fmt: skip
+            TrainConfig.tiny(step_stride=bad)
+    # the flag the evidence pipeline looks for and passes
+    assert trainer_supports("--step-stride")
+    args = build_parser().parse_args(
+        ["train", "--episodes", "e", "--out", str(tmp_path), "--step-stride", "5"]
+    )
+    assert args.step_stride == 5
 
 
 def test_resume_continues_where_it_stopped(episodes: Path, tmp_path: Path) -> None:

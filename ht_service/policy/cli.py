@@ -37,6 +37,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument(
         "--max-train-episodes", type=int, help="use a seeded subset of the training episodes"
     )
+    t.add_argument(
+        "--step-stride",
+        type=int,
+        help="samples are every N-th control step of each episode, for training and validation "
+        "(default 1: every step, the paper recipe; targets keep every step's actions)",
+    )
     t.add_argument("--encoders", help="converted R3M/AVID weights (ht policy convert-weights)")
     t.add_argument("--byola", help="BYOL-A encoder weights (ht train-byola output) for byola")
     t.add_argument("--resume", action="store_true", help="continue from RUN/last.pt")
@@ -96,7 +102,8 @@ def _train(args: argparse.Namespace) -> int:
     from ht_service.policy.train import train
 
     overrides = {}
-    for key in ("epochs", "batch_size", "lr", "patience", "val_fraction", "max_train_episodes"):
+    for key in ("epochs", "batch_size", "lr", "patience", "val_fraction", "max_train_episodes",
+                "step_stride"):  # fmt: skip
         v = getattr(args, key)
         if v is not None:
             overrides[key] = v

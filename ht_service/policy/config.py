@@ -224,6 +224,10 @@ class TrainConfig(_ConfigMixin):
     # ablations (50 % of the demonstrations) without moving files; None = all
     max_train_episodes: int | None = None
     seed: int = 0
+    # samples are every n-th control step of each episode (train and validation alike); the
+    # targets still hold every step's actions. 1 = every step (the paper); consecutive 30 Hz
+    # steps are near-duplicates, so a stride cuts the epoch cost about n-fold on a slow machine
+    step_stride: int = 1
     grad_clip: float | None = None
     num_threads: int | None = None  # torch CPU threads (None: torch's default)
     frame_cache_bytes: int = 8 << 30  # decoded, resized frames kept in memory up to this
@@ -239,7 +243,7 @@ class TrainConfig(_ConfigMixin):
     color_jitter: tuple[float, float, float, float] = (0.3, 0.3, 0.1, 0.2)
 
     def __post_init__(self) -> None:
-        for name in ("batch_size", "epochs", "patience"):
+        for name in ("batch_size", "epochs", "patience", "step_stride"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
                 raise ValueError(f"TrainConfig.{name} must be a positive int, got {v!r}")

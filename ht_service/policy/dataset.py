@@ -319,7 +319,12 @@ def apply_audio_normalization(
 
 
 class StepDataset:
-    """All (episode, step) samples of some episodes; builds batches (torch imported lazily)."""
+    """The (episode, step) samples of some episodes; builds batches (torch imported lazily).
+
+    Steps 0, n, 2n, ... of each episode are samples (n = ``step_stride``, by default
+    ``tcfg.step_stride``); every step's action stays in the targets, so a sample's H-step target
+    is the same at any stride.
+    """
 
     def __init__(
         self,
@@ -327,14 +332,20 @@ class StepDataset:
         cfg: ModelConfig,
         norm: Normalization,
         tcfg: TrainConfig | None = None,
+        *,
+        step_stride: int | None = None,
     ) -> None:
         self.episodes = list(episodes)
         self.cfg = cfg
         self.tcfg = tcfg or TrainConfig()
         self.norm = norm
+        stride = self.tcfg.step_stride if step_stride is None else step_stride
+        if not isinstance(stride, int) or isinstance(stride, bool) or stride <= 0:
+            raise ValueError(f"step_stride must be a positive int, got {stride!r}")
+        self.step_stride = stride
         h = cfg.horizon
         self.index = np.array(
-            [(ei, t) for ei, e in enumerate(self.episodes) for t in range(e.n_steps)],
+            [(ei, t) for ei, e in enumerate(self.episodes) for t in range(0, e.n_steps, stride)],
             dtype=np.int64,
         ).reshape(-1, 2)
         self._targets = []

@@ -677,16 +677,46 @@ impl Engine {
 
     /// The window-wide steps: the top_db clamp over all (T x F) values, then normalisation.
     pub fn finalize(&self, rows: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU supports AVX-512F (checked above); same operations, same
+                // results.
+                return unsafe { self.finalize_avx512(rows) };
+            }
+            if std::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports AVX2 (checked above); same operations, same results.
+                return unsafe { self.finalize_avx2(rows) };
+            }
+        }
+        self.finalize_impl(rows)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn finalize_avx512(&self, rows: &mut [f32]) {
+        self.finalize_impl(rows)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn finalize_avx2(&self, rows: &mut [f32]) {
+        self.finalize_impl(rows)
+    }
+
+    #[inline(always)]
+    fn finalize_impl(&self, rows: &mut [f32]) {
         if let Compression::Db {
             top_db: Some(top), ..
         } = self.cfg.compression
         {
-            // Eight running maxima (max is exact, so the lane split changes nothing).
-            let mut lanes = [f32::NEG_INFINITY; 8];
-            let mut chunks = rows.chunks_exact(8);
+            // 32 running maxima (max is exact, so the lane split changes nothing; a NaN is
+            // skipped, as f32::max does, but with one compare per lane so it vectorises).
+            let mut lanes = [f32::NEG_INFINITY; 32];
+            let mut chunks = rows.chunks_exact(32);
             for c in &mut chunks {
-                for l in 0..8 {
-                    lanes[l] = lanes[l].max(c[l]);
+                for l in 0..32 {
+                    lanes[l] = if c[l] > lanes[l] { c[l] } else { lanes[l] };
                 }
             }
             let peak = chunks
