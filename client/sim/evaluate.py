@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from client.sim.runner import EpisodeResult, make_safety, open_writer, summarize
 from client.sim.tasks import Task
@@ -47,10 +49,19 @@ def run_policy_episode(
     duration_s: float | None = None,
     executor_kwargs: dict | None = None,
     stream_kwargs: dict | None = None,
+    robot_id: str | None = None,
+    wrap_source: Callable[[Any], Any] | None = None,
+    report_dropped_due: bool = False,
 ) -> EpisodeResult:
     """One closed-loop episode against a running server; returns success, reward and the
     executor's counters in `metrics`. `duration_s` defaults to the task's time limit;
-    `executor_kwargs` / `stream_kwargs` go to `client.executor.Executor` / `StreamClient`."""
+    `executor_kwargs` / `stream_kwargs` go to `client.executor.Executor` / `StreamClient`.
+
+    Seams for callers that run this loop with changes (the evidence run's added latency):
+    `robot_id` replaces the default `sim-<task>-<setting>-<seed>`; `wrap_source(client)`
+    returns the `ChunkSource` the executor reads instead of the streaming client itself
+    (audio and frames are still sent, and connection counted, on the client);
+    `report_dropped_due` adds the executor's `dropped_due` counter to `metrics`."""
     from client.executor import Executor
     from client.stream import StreamClient
 
@@ -64,7 +75,7 @@ def run_policy_episode(
         audio_dtype=sens.audio_dtype,
         camera_rate_hz=sens.camera_rate_hz,
         token=token,
-        robot_id=f"sim-{task.name}-{setting}-{seed}",
+        robot_id=f"sim-{task.name}-{setting}-{seed}" if robot_id is None else robot_id,
         **(stream_kwargs or {}),
     )
     writer = open_writer(Path(out_path), task, {"policy_server": server}) if out_path else None
@@ -100,7 +111,8 @@ def run_policy_episode(
                 f"could not connect to {stream_url(server)} in {connect_timeout_s} s"
             )
         kwargs = {"sync": True, **(executor_kwargs or {})}
-        executor = Executor(safety, client, task.clock, h=h, on_tick=tick_hook, **kwargs)
+        source = client if wrap_source is None else wrap_source(client)
+        executor = Executor(safety, source, task.clock, h=h, on_tick=tick_hook, **kwargs)
         stats = executor.run(
             duration_s=task.max_duration_s if duration_s is None else duration_s,
             before_tick=before_tick,
@@ -120,6 +132,7 @@ def run_policy_episode(
         **task.metrics(),
         "executed": stats.executed,
         "dropped_late": stats.dropped_late,
+        **({"dropped_due": stats.dropped_due} if report_dropped_due else {}),
         "stale_replies": stats.stale_replies,
         "requests": stats.requests,
         "starved_ticks": stats.starved_ticks,

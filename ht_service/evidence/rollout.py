@@ -1,9 +1,9 @@
 """Closed-loop rollouts for the evidence run, through the real service.
 
-With no added latency a rollout is exactly `ht sim eval`'s episode
-(`client.sim.evaluate.run_policy_episode`: streaming client -> executor with `sync=True` ->
-safety layer -> simulated arm). With an added serving latency L, the same loop runs with the
-streaming client wrapped in `DelayedChunkSource`: every reply becomes visible to the executor L
+Every rollout is `ht sim eval`'s episode (`client.sim.evaluate.run_policy_episode`: streaming
+client -> executor with `sync=True` -> safety layer -> simulated arm). With an added serving
+latency L, the same loop runs with the streaming client wrapped (its `wrap_source` seam) in
+`DelayedChunkSource`: every reply becomes visible to the executor L
 seconds of *simulated* time after its request, as a slower server would make it on a robot.
 The simulation still waits for the real reply (so results do not depend on this machine's
 speed); the executor then drops the actions whose time has passed, which is what latency costs.
@@ -66,80 +66,6 @@ class DelayedChunkSource:
         return list(take()) if take is not None else []
 
 
-def _delayed_episode(
-    task: Any,
-    seed: int,
-    setting: str,
-    server: str,
-    *,
-    h: int,
-    delay_s: float,
-    duration_s: float | None,
-    hold_success_s: float = 0.5,
-    connect_timeout_s: float = 30.0,
-) -> Any:
-    """`run_policy_episode` with the client wrapped in DelayedChunkSource (no recording)."""
-    from client.executor import Executor
-    from client.sim.evaluate import stream_url
-    from client.sim.runner import EpisodeResult, make_safety
-    from client.stream import StreamClient
-
-    task.reset(seed, setting)
-    safety = make_safety(task)
-    sens = task.sensors
-    client = StreamClient(
-        stream_url(server),
-        audio_rate_hz=sens.audio_rate_hz,
-        audio_channels=sens.audio_channels,
-        audio_dtype=sens.audio_dtype,
-        camera_rate_hz=sens.camera_rate_hz,
-        robot_id=f"evidence-{task.name}-{setting}-{seed}-lat{delay_s}",
-    )
-    source = DelayedChunkSource(client, task.clock, delay_s)
-    dt = 1.0 / task.arm.control_rate_hz
-    success_for = [0.0]
-
-    def before_tick(_t: float) -> None:
-        client.send_packet(sens.poll())
-
-    def should_stop() -> bool:
-        success_for[0] = success_for[0] + dt if task.success() else 0.0
-        return success_for[0] >= hold_success_s or task.done()
-
-    t_wall = time.monotonic()
-    try:
-        client.start()
-        if not client.wait_connected(connect_timeout_s):
-            raise RuntimeError(f"could not connect to {server} in {connect_timeout_s} s")
-        executor = Executor(safety, source, task.clock, h=h, sync=True)
-        stats = executor.run(
-            duration_s=task.max_duration_s if duration_s is None else duration_s,
-            before_tick=before_tick,
-            should_stop=should_stop,
-        )
-        success, reward = task.success(), task.reward()
-    finally:
-        client.close()
-        safety.stop("episode end")
-    lat = stats.latency_quantile_s(0.5)
-    metrics = {
-        **task.metrics(),
-        "executed": stats.executed,
-        "dropped_late": stats.dropped_late,
-        "dropped_due": getattr(stats, "dropped_due", None),
-        "stale_replies": stats.stale_replies,
-        "requests": stats.requests,
-        "starved_ticks": stats.starved_ticks,
-        "connects": client.stats.connects,
-        "latency_p50_s": None if lat is None else round(lat, 4),
-        "safety_interventions": dict(safety.interventions),
-        "wall_s": round(time.monotonic() - t_wall, 2),
-    }
-    return EpisodeResult(
-        task.name, setting, int(seed), success, reward, stats.ticks, task.sim.time, metrics, None
-    )
-
-
 def rollout(
     task: Any,
     seed: int,
@@ -154,14 +80,23 @@ def rollout(
     """One closed-loop rollout; returns `EpisodeResult.to_dict()` plus the wall time."""
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     t0 = time.monotonic()
-    if added_latency_ms and added_latency_ms > 0:
-        r = _delayed_episode(
-            task, seed, setting, server, h=h, delay_s=added_latency_ms / 1000.0,
-            duration_s=duration_s,
-        )  # fmt: skip
-    else:
-        from client.sim.evaluate import run_policy_episode
+    from client.sim.evaluate import run_policy_episode
 
+    if added_latency_ms and added_latency_ms > 0:
+        delay_s = added_latency_ms / 1000.0
+        # The simulator's episode with the client's replies delayed (no recording).
+        r = run_policy_episode(
+            task,
+            seed,
+            setting,
+            server,
+            h=h,
+            duration_s=duration_s,
+            robot_id=f"evidence-{task.name}-{setting}-{seed}-lat{delay_s}",
+            wrap_source=lambda client: DelayedChunkSource(client, task.clock, delay_s),
+            report_dropped_due=True,
+        )
+    else:
         r = run_policy_episode(
             task, seed, setting, server, h=h, duration_s=duration_s, out_path=record_path
         )

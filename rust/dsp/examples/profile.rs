@@ -3,88 +3,26 @@ use ht_dsp::*;
 use std::time::Instant;
 
 fn main() {
-    let cfg = SpecConfig {
-        sample_rate: 16000,
-        n_fft: 1024,
-        win_length: 1024,
-        hop: 160,
-        n_frames: 200,
-        center: false,
-        reflect: true,
-        window_samples: 0,
-        filterbank: Filterbank::Mel {
-            n_mels: 128,
-            f_min: 0.0,
-            f_max: 8000.0,
-            scale: MelScale::Htk,
-            slaney_norm: false,
-        },
-        compression: Compression::Db {
-            amin: 1e-10,
-            reference: 1.0,
-            top_db: Some(100.0),
-        },
-        norm: None,
-        norm_eps: 0.0,
-    };
+    let cfg = SpecConfig::paper16k();
     let e = Engine::new(cfg).unwrap();
     let mut w = e.worker();
     let x: Vec<f32> = (0..1024)
         .map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5)
         .collect();
     let mut out = vec![0.0f32; 128];
-    let mut best = f64::INFINITY;
-    for _ in 0..400 {
-        let t = Instant::now();
-        for _ in 0..50 {
-            e.frame(&mut w, &x, &mut out);
-        }
-        best = best.min(t.elapsed().as_secs_f64() / 50.0);
-    }
+    let best = best_of(400, 50, || e.frame(&mut w, &x, &mut out));
     println!("frame (best of 400 x 50): {:.3} us", best * 1e6);
-    {
-        use realfft::RealFftPlanner;
-        let fft = RealFftPlanner::<f64>::new().plan_fft_forward(1024);
-        let (mut a, mut b, mut s) = (
-            fft.make_input_vec(),
-            fft.make_output_vec(),
-            fft.make_scratch_vec(),
-        );
-        let mut best = f64::INFINITY;
-        for _ in 0..400 {
-            let t = Instant::now();
-            for _ in 0..50 {
-                let _ = fft.process_with_scratch(&mut a, &mut b, &mut s);
-            }
-            best = best.min(t.elapsed().as_secs_f64() / 50.0);
-        }
-        println!("realfft f64 1024 (best): {:.3} us", best * 1e6);
-        let fft = RealFftPlanner::<f32>::new().plan_fft_forward(1024);
-        let (mut a, mut b, mut s) = (
-            fft.make_input_vec(),
-            fft.make_output_vec(),
-            fft.make_scratch_vec(),
-        );
-        let mut best = f64::INFINITY;
-        for _ in 0..400 {
-            let t = Instant::now();
-            for _ in 0..50 {
-                let _ = fft.process_with_scratch(&mut a, &mut b, &mut s);
-            }
-            best = best.min(t.elapsed().as_secs_f64() / 50.0);
-        }
-        println!("realfft f32 1024 (best): {:.3} us", best * 1e6);
-    }
+    let best = realfft_best::<f64>(1024);
+    println!("realfft f64 1024 (best): {:.3} us", best * 1e6);
+    let best = realfft_best::<f32>(1024);
+    println!("realfft f32 1024 (best): {:.3} us", best * 1e6);
     let k = ResampleKernel::new(32000, 16000, 6, 0.99).unwrap();
     let sig: Vec<f32> = (0..64000)
         .map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5)
         .collect();
-    let mut best = f64::INFINITY;
-    for _ in 0..100 {
-        let t = Instant::now();
+    let best = best_of(100, 1, || {
         std::hint::black_box(resample_full(&k, &sig));
-        best = best.min(t.elapsed().as_secs_f64());
-    }
+    });
     println!("resample 64000 -> 32000 (best): {:.1} us", best * 1e6);
     let data: Vec<i16> = (0..65792 * 4)
         .map(|i| ((i * 7919) % 20000) as i16 - 10000)
@@ -166,6 +104,32 @@ fn main() {
         "200 bank.apply (median): {b:.1} us; {} weights",
         e.bank.weights.len()
     );
+}
+
+/// The best over `outer` timings of the mean time of one call of `f` in `inner` calls, in s.
+fn best_of(outer: usize, inner: usize, mut f: impl FnMut()) -> f64 {
+    let mut best = f64::INFINITY;
+    for _ in 0..outer {
+        let t = Instant::now();
+        for _ in 0..inner {
+            f();
+        }
+        best = best.min(t.elapsed().as_secs_f64() / inner as f64);
+    }
+    best
+}
+
+/// `best_of(400, 50, ..)` for realfft's forward transform of `n` points in `T`.
+fn realfft_best<T: realfft::FftNum>(n: usize) -> f64 {
+    let fft = realfft::RealFftPlanner::<T>::new().plan_fft_forward(n);
+    let (mut a, mut b, mut s) = (
+        fft.make_input_vec(),
+        fft.make_output_vec(),
+        fft.make_scratch_vec(),
+    );
+    best_of(400, 50, || {
+        let _ = fft.process_with_scratch(&mut a, &mut b, &mut s);
+    })
 }
 
 #[target_feature(enable = "avx512f")]

@@ -689,22 +689,56 @@ mod tests {
             .collect()
     }
 
+    /// An unmasked int16 stream with default decoding.
+    fn stream(
+        engine: &Arc<Engine>,
+        kernel: &Arc<ResampleKernel>,
+        channels: usize,
+        rate: u32,
+        history: usize,
+    ) -> Stream {
+        Stream::new(
+            engine.clone(),
+            kernel.clone(),
+            channels,
+            rate,
+            None,
+            Decoding::default(),
+            history,
+        )
+        .unwrap()
+    }
+
+    /// The batch reference: the one window of unmasked int16 `x` that ends at `end`.
+    fn batch_window(
+        engine: &Engine,
+        kernel: &ResampleKernel,
+        x: &[i16],
+        channels: usize,
+        end: i64,
+        out: &mut [f32],
+    ) {
+        batch(
+            engine,
+            kernel,
+            Samples::I16(x),
+            channels,
+            None,
+            Decoding::default(),
+            &[end],
+            1,
+            out,
+        )
+        .unwrap();
+    }
+
     #[test]
     fn stream_equals_batch_with_odd_blocks_and_gaps() {
         for center in [false, true] {
             let engine = Arc::new(Engine::new(cfg(center)).unwrap());
             let kernel = Arc::new(ResampleKernel::new(32000, 16000, 6, 0.99).unwrap());
             let x = noise(20000, 2);
-            let mut st = Stream::new(
-                engine.clone(),
-                kernel.clone(),
-                2,
-                32000,
-                None,
-                Decoding::default(),
-                0,
-            )
-            .unwrap();
+            let mut st = stream(&engine, &kernel, 2, 32000, 0);
             // Pushed stream: blocks with gaps; build the zero-filled reference alongside.
             let mut filled: Vec<i16> = Vec::new();
             let mut pos = 0usize;
@@ -727,18 +761,7 @@ mod tests {
                 let info = st.window(&mut out);
                 assert_eq!(info.end_sample, idx);
                 let mut want = vec![0.0f32; t * f];
-                batch(
-                    &engine,
-                    &kernel,
-                    Samples::I16(&filled),
-                    2,
-                    None,
-                    Decoding::default(),
-                    &[idx],
-                    1,
-                    &mut want,
-                )
-                .unwrap();
+                batch_window(&engine, &kernel, &filled, 2, idx, &mut want);
                 assert_eq!(out, want, "center={center} block {k}");
             }
         }
@@ -749,16 +772,7 @@ mod tests {
         let engine = Arc::new(Engine::new(cfg(false)).unwrap());
         let kernel = Arc::new(ResampleKernel::new(48000, 16000, 6, 0.99).unwrap());
         let x = noise(4000, 1);
-        let mut st = Stream::new(
-            engine.clone(),
-            kernel.clone(),
-            1,
-            48000,
-            None,
-            Decoding::default(),
-            0,
-        )
-        .unwrap();
+        let mut st = stream(&engine, &kernel, 1, 48000, 0);
         st.push(Samples::I16(&x[..2000]), Some(0), Some(0.0))
             .unwrap();
         st.push(Samples::I16(&x[2000..]), Some(200_000), Some(4.0))
@@ -770,18 +784,7 @@ mod tests {
         filled.resize(200_000, 0);
         filled.extend_from_slice(&x[2000..]);
         let mut want = vec![0.0f32; t * f];
-        batch(
-            &engine,
-            &kernel,
-            Samples::I16(&filled),
-            1,
-            None,
-            Decoding::default(),
-            &[filled.len() as i64],
-            1,
-            &mut want,
-        )
-        .unwrap();
+        batch_window(&engine, &kernel, &filled, 1, filled.len() as i64, &mut want);
         assert_eq!(out, want);
         assert_eq!(info.end_sample, 202_000);
         assert!(
@@ -807,16 +810,7 @@ mod tests {
             let engine = Arc::new(Engine::new(cfg(center)).unwrap());
             let kernel = Arc::new(ResampleKernel::new(32000, 16000, 6, 0.99).unwrap());
             let x = noise(170_000, 2);
-            let mut st = Stream::new(
-                engine.clone(),
-                kernel.clone(),
-                2,
-                32000,
-                None,
-                Decoding::default(),
-                4000,
-            )
-            .unwrap();
+            let mut st = stream(&engine, &kernel, 2, 32000, 4000);
             // A gap at 9000 so that real_fraction is checked on earlier windows too.
             st.push(Samples::I16(&x[..2 * 9000]), Some(0), None)
                 .unwrap();
@@ -843,31 +837,18 @@ mod tests {
                 earliest,
             ] {
                 let info = st.window_at(end, &mut out).unwrap();
-                batch(
+                batch_window(
                     &engine,
                     &kernel,
-                    Samples::I16(&filled[..2 * end as usize]),
+                    &filled[..2 * end as usize],
                     2,
-                    None,
-                    Decoding::default(),
-                    &[end],
-                    1,
+                    end,
                     &mut want,
-                )
-                .unwrap();
+                );
                 assert_eq!(out, want, "center={center} end={end}");
                 assert_eq!(info.end_sample, end);
                 // The reference: a stream pushed only up to `end`.
-                let mut r = Stream::new(
-                    engine.clone(),
-                    kernel.clone(),
-                    2,
-                    32000,
-                    None,
-                    Decoding::default(),
-                    0,
-                )
-                .unwrap();
+                let mut r = stream(&engine, &kernel, 2, 32000, 0);
                 let cut = (end as usize).min(9000);
                 r.push(Samples::I16(&x[..2 * cut]), Some(0), None).unwrap();
                 if end > 9500 {

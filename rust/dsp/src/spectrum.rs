@@ -68,6 +68,36 @@ pub struct SpecConfig {
 }
 
 impl SpecConfig {
+    /// The `paper16k` preset (`FrontendConfig.preset("paper16k")` on the Python side): 16 kHz,
+    /// 1024-point frames every 160 samples, 200 frames, 128 HTK mel bands to 8 kHz, dB with
+    /// `top_db` 100, no normalisation.
+    pub fn paper16k() -> SpecConfig {
+        SpecConfig {
+            sample_rate: 16000,
+            n_fft: 1024,
+            win_length: 1024,
+            hop: 160,
+            n_frames: 200,
+            center: false,
+            reflect: true,
+            window_samples: 0,
+            filterbank: Filterbank::Mel {
+                n_mels: 128,
+                f_min: 0.0,
+                f_max: 8000.0,
+                scale: MelScale::Htk,
+                slaney_norm: false,
+            },
+            compression: Compression::Db {
+                amin: 1e-10,
+                reference: 1.0,
+                top_db: Some(100.0),
+            },
+            norm: None,
+            norm_eps: 0.0,
+        }
+    }
+
     /// Number of feature bins (F).
     pub fn n_bins(&self) -> usize {
         match &self.filterbank {
@@ -768,36 +798,9 @@ impl Engine {
 mod tests {
     use super::*;
 
-    pub fn paper() -> SpecConfig {
-        SpecConfig {
-            sample_rate: 16000,
-            n_fft: 1024,
-            win_length: 1024,
-            hop: 160,
-            n_frames: 200,
-            center: false,
-            reflect: true,
-            window_samples: 0,
-            filterbank: Filterbank::Mel {
-                n_mels: 128,
-                f_min: 0.0,
-                f_max: 8000.0,
-                scale: MelScale::Htk,
-                slaney_norm: false,
-            },
-            compression: Compression::Db {
-                amin: 1e-10,
-                reference: 1.0,
-                top_db: Some(100.0),
-            },
-            norm: None,
-            norm_eps: 0.0,
-        }
-    }
-
     #[test]
     fn mel_bank_is_sparse_and_peaks_at_one() {
-        let bank = SparseBank::build(&paper());
+        let bank = SparseBank::build(&SpecConfig::paper16k());
         assert_eq!(bank.bands.len(), 128);
         assert!(bank.weights.len() < 1200, "{} weights", bank.weights.len());
         let peak = bank.weights.iter().fold(0.0f32, |m, &w| m.max(w));
@@ -849,7 +852,7 @@ mod tests {
 
     #[test]
     fn sine_lands_in_the_right_band_and_silence_is_floor() {
-        let e = Engine::new(paper()).unwrap();
+        let e = Engine::new(SpecConfig::paper16k()).unwrap();
         let mut w = e.worker();
         let x: Vec<f32> = (0..1024)
             .map(|i| (2.0 * std::f32::consts::PI * 1000.0 * i as f32 / 16000.0).sin())
@@ -869,7 +872,7 @@ mod tests {
     #[test]
     fn split_real_fft_power_matches_a_direct_dft() {
         for n_fft in [2usize, 6, 8, 30, 64, 1024] {
-            let mut c = paper();
+            let mut c = SpecConfig::paper16k();
             c.n_fft = n_fft;
             c.win_length = n_fft;
             c.filterbank = Filterbank::Mel {
@@ -905,7 +908,7 @@ mod tests {
 
     #[test]
     fn top_db_clamps_over_the_whole_window() {
-        let e = Engine::new(paper()).unwrap();
+        let e = Engine::new(SpecConfig::paper16k()).unwrap();
         let mut rows = vec![-150.0f32; 256];
         rows[3] = 10.0;
         e.finalize(&mut rows);
@@ -915,17 +918,17 @@ mod tests {
 
     #[test]
     fn bad_configs_are_rejected_with_names() {
-        let mut c = paper();
+        let mut c = SpecConfig::paper16k();
         c.hop = 0;
         assert!(c.validate().unwrap_err().message.contains("hop_length=0"));
-        let mut c = paper();
+        let mut c = SpecConfig::paper16k();
         c.win_length = 2048;
         assert!(c
             .validate()
             .unwrap_err()
             .message
             .contains("win_length=2048"));
-        let mut c = paper();
+        let mut c = SpecConfig::paper16k();
         c.filterbank = Filterbank::Mel {
             n_mels: 64,
             f_min: 0.0,
@@ -934,14 +937,14 @@ mod tests {
             slaney_norm: false,
         };
         assert!(c.validate().unwrap_err().message.contains("f_max=9000"));
-        let mut c = paper();
+        let mut c = SpecConfig::paper16k();
         c.norm = Some((vec![0.0; 3], vec![1.0; 3]));
         assert!(c.validate().is_err());
     }
 
     #[test]
     fn avid_pairs_pool_power() {
-        let mut c = paper();
+        let mut c = SpecConfig::paper16k();
         c.filterbank = Filterbank::AvidPairs;
         let bank = SparseBank::build(&c);
         assert_eq!(bank.bands.len(), 257);
