@@ -96,6 +96,10 @@ def _session(path: Path, threads: int) -> Any:
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.log_severity_level = 3
+    # idle intra-op threads sleep instead of spinning: spinning threads take the cores that the
+    # other inference workers and the event loop need (measured: 2 spinning threads made the
+    # vision encoder slower than 1 thread on a 2-core machine)
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
 
 

@@ -4,6 +4,7 @@ training's."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -50,6 +51,26 @@ def test_runtime_modules_do_not_import_torch() -> None:
         "assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_server_sessions_use_default_threads_and_sleep_when_idle() -> None:
+    """The server's default: min(4, CPUs) intra-op threads per graph, and idle ORT threads
+    sleep (spinning threads took the cores the other worker and the event loop need)."""
+    from ht_service.bundle import DEFAULT_BUNDLE_DIR
+    from ht_service.runtime import default_threads
+    from ht_service.server.app import _default_policy_factory
+    from ht_service.server.settings import Settings
+
+    policy = _default_policy_factory(DEFAULT_BUNDLE_DIR, Settings.from_env({}))
+    assert policy.threads == default_threads() == max(1, min(4, os.cpu_count() or 1))
+    assert set(policy._graphs) == {"vision", "audio", "fusion"}
+    for sess in policy._graphs.values():
+        opts = sess.get_session_options()
+        assert opts.intra_op_num_threads == policy.threads
+        assert opts.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+    pinned = _default_policy_factory(DEFAULT_BUNDLE_DIR, Settings.from_env({"HT_ORT_THREADS": "3"}))
+    assert pinned.threads == 3
+    assert pinned._graphs["vision"].get_session_options().intra_op_num_threads == 3
 
 
 torch = pytest.importorskip("torch")

@@ -7,7 +7,7 @@
     JPEG frames in real time and getting a chunk every h = 2 control steps (``--mode request``:
     the client sends ``act``; ``--mode tick``: the server ticks): latency from the message that
     completes the observation to the chunk received, p50/p99, as a fraction of the 66.7 ms
-    budget.
+    budget; beside it the floor: the chunk's encoders and head alone, paced the same way.
 
 The model is ``ModelConfig.paper()`` with random weights (speed does not depend on the values),
 exported once to a cache folder. Not a test: the numbers depend on the machine and its load.
@@ -29,6 +29,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from ht_service.runtime import default_threads
 
 BUDGET_MS = 2 / 30.0 * 1e3  # h = 2 steps at 30 Hz
 
@@ -184,6 +186,47 @@ def bench_cached_tick(bundle: Path, episode: Path, threads: int, reps: int) -> d
         "tick_frames_cached": res.timings["frames_cached"],
         "tick_breakdown_ms": {k: round(v, 3) for k, v in res.timings.items() if k.endswith("_ms")},
     }
+
+
+def bench_compute_floor(bundle: Path, threads: int, ticks: int = 150) -> dict[str, Any]:
+    """The chunk's own work with no server around it: one new frame through the vision encoder,
+    one audio window through the audio encoder, the fusion head, paced as the ticks of (c) are
+    (one every 66.7 ms, idle between). No network, queue or JPEG decode: a chunk in (c) cannot
+    be faster than this on the same machine, so its p99 bounds what (c) can reach."""
+    from ht_service.runtime import BundlePolicy
+
+    policy = BundlePolicy(bundle, threads=threads, verify=False)
+    policy.warm_up()
+    rng = np.random.default_rng(0)
+    crop = policy.manifest["image"]["crop"]
+    shape = policy.manifest["graphs"]["audio"]["inputs"][0]["shape"]
+    frame = (rng.random((1, 3, crop, crop)) * 255).astype(np.float32)
+    spec = rng.standard_normal((1, 1, int(shape[2]), int(shape[3]))).astype(np.float32)
+    cached = policy.embed_frames(np.repeat(frame, len(policy.frame_offsets), axis=0))
+    parts: dict[str, list[float]] = {"vision": [], "audio": [], "head": [], "total": []}
+    next_tick = time.perf_counter()
+    for _ in range(ticks):
+        next_tick += BUDGET_MS / 1e3
+        t0 = time.perf_counter()
+        new = policy.embed_frames(frame)
+        t1 = time.perf_counter()
+        audio = policy.embed_audio(spec)
+        t2 = time.perf_counter()
+        policy.head(np.concatenate([cached[:-1], new])[None], audio)
+        t3 = time.perf_counter()
+        for k, dt in (
+            ("vision", t1 - t0),
+            ("audio", t2 - t1),
+            ("head", t3 - t2),
+            ("total", t3 - t0),
+        ):
+            parts[k].append(dt * 1e3)
+        time.sleep(max(0.0, next_tick - time.perf_counter()))
+    out: dict[str, Any] = {"threads": threads, "ticks": ticks}
+    for k, xs in parts.items():
+        out[k] = {"p50_ms": _pct(xs, 50), "p99_ms": _pct(xs, 99)}
+    out["total_p99_fraction_of_budget"] = out["total"]["p99_ms"] / BUDGET_MS
+    return out
 
 
 def _free_port() -> int:
@@ -390,7 +433,7 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     parser.add_argument(
         "--server-threads", type=int, default=None,
-        help="server ONNX Runtime threads (default: CPUs / workers)",
+        help="server ONNX Runtime threads (default: the server's, min(4, CPUs))",
     )  # fmt: skip
     parser.add_argument("--cache", default=None, help="folder for the exported paper bundle")
     parser.add_argument("--parts", default="abc", help="which parts to run (default abc)")
@@ -422,7 +465,8 @@ def main(argv: list[str] | None = None) -> int:
         out["b_cached_tick"] = bench_cached_tick(bundle, episodes[0], args.threads, args.reps)
     if "c" in args.parts:
         counts = [int(x) for x in args.sessions.split(",") if x]
-        server_threads = args.server_threads or max(1, (os.cpu_count() or 1) // args.workers)
+        server_threads = args.server_threads or default_threads()
+        out["c_compute_floor"] = bench_compute_floor(bundle, server_threads)
         out["c_ws_sessions"] = bench_sessions(
             bundle, episodes[0], counts, args.duration, server_threads, args.workers, args.mode
         )
@@ -445,6 +489,17 @@ def main(argv: list[str] | None = None) -> int:
             f"({b['uncached_forward']['min_ms']:.1f}) ms, cached tick "
             f"{b['cached_tick']['median_ms']:.1f} ({b['cached_tick']['min_ms']:.1f}) ms -> "
             f"{b['ratio_median']:.2f}x ({b['ratio_min']:.2f}x) cheaper"
+        )
+    floor = out.get("c_compute_floor")
+    if not args.json and floor:
+        print(
+            f"(c) floor, the chunk's encoders and head alone ({floor['threads']} threads, "
+            f"paced at 15 Hz): vision p50 {floor['vision']['p50_ms']:.1f} / p99 "
+            f"{floor['vision']['p99_ms']:.1f} ms, audio {floor['audio']['p50_ms']:.1f} / "
+            f"{floor['audio']['p99_ms']:.1f}, head {floor['head']['p50_ms']:.1f} / "
+            f"{floor['head']['p99_ms']:.1f}; all {floor['total']['p50_ms']:.1f} / "
+            f"{floor['total']['p99_ms']:.1f} ms ({floor['total_p99_fraction_of_budget']:.2f} "
+            "of 66.7 ms at p99)"
         )
     if not args.json and c:
         print(f"(c) mode {c['mode']}, server {c['server']}, {c['duration_s']} s per count")

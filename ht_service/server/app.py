@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import hmac
 import logging
-import os
 import threading
 import time
 from collections.abc import AsyncIterator, Callable
@@ -31,10 +30,12 @@ PolicyFactory = Callable[[Path, Settings], Any]
 def _default_policy_factory(bundle_dir: Path, settings: Settings) -> Any:
     from ht_service.runtime import BundlePolicy
 
-    threads = settings.ort_threads or max(
-        1, min(8, (os.cpu_count() or 1) // settings.infer_workers)
-    )
-    return BundlePolicy(bundle_dir, threads=threads, verify=False)
+    # default: every worker gets min(4, CPUs) intra-op threads. Idle ORT threads sleep (see
+    # runtime._session), so the two default workers share the cores instead of fighting for
+    # them, and a chunk's encoders use every core when they are the only work (on 2 cores this
+    # cut the 1-session p50 by ~7 ms against 1 thread per worker; `python -m ht_service.bench
+    # serve --parts c --workers N --server-threads N` compares)
+    return BundlePolicy(bundle_dir, threads=settings.ort_threads, verify=False)
 
 
 def _is_loopback_addr(addr: Any) -> bool:
