@@ -176,6 +176,9 @@ def recorded_run(tmp_path) -> Path:
     (out / "tsne" / "spatula.png").write_bytes(_tiny_png())
     append_jsonl(out / "timings.jsonl", {"stage": "train", "name": "x", "wall_s": 12.0})
     append_jsonl(out / "timings.jsonl", {"stage": "stage", "name": "train", "wall_s": 12.5})
+    append_jsonl(out / "timings.jsonl", {"stage": "stage", "name": "eval", "wall_s": 47.5})
+    append_jsonl(out / "timings.jsonl", {"stage": "run", "name": "train", "wall_s": 15.0})
+    append_jsonl(out / "timings.jsonl", {"stage": "run", "name": "eval", "wall_s": 50.0})
     append_jsonl(out / "failures.jsonl", {"stage": "tsne", "name": "spoon", "error": "boom\nlast"})
     return out
 
@@ -215,9 +218,22 @@ def test_report_tables_from_recorded_rollouts(recorded_run, tmp_path):
     assert lo > 0 and "audio helps: scratch beats vision-only" in md
     # ablations (spatula, train, seed 0, 5 rollouts): h = 1 fails always; baseline has 5
     # rollouts (k = 0..4 -> successes at k = 0, 1, 3, 4)
-    assert "| executed steps h | h=1 | 5 | 0.0 [0.0, 43.4] | 0.100 |" in md
+    # h = 1 against the main setting (h = 2): 0/5 - 4/5 = -80 points, interval below zero
+    lo, hi = diff_interval(0, 5, 4, 5)
+    assert hi < 0
+    assert (
+        f"| executed steps h | h=1 | 5 | 0.0 [0.0, 43.4] | 0.100 | "
+        f"-80.0 [{100 * lo:+.1f}, {100 * hi:+.1f}]* |" in md
+    )
     lo, hi = wilson_interval(4, 5)
-    assert f"| executed steps h | h=2 | 5 | 80.0 [{100 * lo:.1f}, {100 * hi:.1f}] |" in md
+    assert (
+        f"| executed steps h | h=2 | 5 | 80.0 [{100 * lo:.1f}, {100 * hi:.1f}] | 0.760 | (main) |"
+        in md
+    )
+    assert "Resolved at this number of rollouts: executed steps h h=1." in md
+    # stage totals and the end-to-end time of the invocations
+    assert "| **all stages** | - | - | **60** (1.0 min) |" in md
+    assert "End to end: 1.1 min of `ht evidence run` in 2 invocation(s) (stages eval, train)" in md
     assert "| added serving latency | +100 ms | 5 |" in md
     assert "| fusion | MLP (scratch audio) | 5 |" in md
     assert "| data size | 150 % | 5 |" in md

@@ -562,6 +562,7 @@ class Pipeline:
         if bad:
             raise ValueError(f"stages must be among {self.STAGES}, got {bad}")
         self.stage_plan(replan=replan)
+        t_run = time.monotonic()
         for stage in self.STAGES:
             if stage not in chosen:
                 continue
@@ -569,6 +570,10 @@ class Pipeline:
             self.log(f"[evidence] stage {stage}")
             getattr(self, f"stage_{stage}")()
             self._timing("stage", stage, time.monotonic() - t0, True)
+        # one row per invocation: a resumed run's report adds them up
+        self._timing(
+            "run", ",".join(s for s in self.STAGES if s in chosen), time.monotonic() - t_run, True
+        )
 
 
 def _cpu_children() -> float:

@@ -226,6 +226,19 @@ def _fmt_cell(c: Cell) -> str:
     return f"{_pct(c['success_rate'])} [{_pct(lo)}, {_pct(hi)}]"
 
 
+def _fmt_vs_main(c: Cell, main: Cell | None, is_main: bool) -> str:
+    """An ablation row against the main-setting row: success difference in points with
+    Newcombe's 95 % interval, starred when the interval excludes zero."""
+    if is_main:
+        return "(main)"
+    if main is None:
+        return "-"
+    lo, hi = diff_interval(c["successes"], c["n"], main["successes"], main["n"])
+    d = c["success_rate"] - main["success_rate"]
+    star = "*" if lo > 0 or hi < 0 else ""
+    return f"{100 * d:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]{star}"
+
+
 def _fmt_seed(c: Cell) -> str:
     if c["seeds"] < 2:
         return f"{_pct(c['seed_mean'])} (1 seed)"
@@ -390,6 +403,9 @@ def _timing_table(timings: list[dict[str, Any]], rollouts: list[dict[str, Any]])
             continue
         mean = f"{sum(items) / len(items):.1f}" if items else "-"
         rows.append([stage, len(items) or "-", mean, f"{total:.0f}" if total is not None else "-"])
+    if stage_total:
+        total = sum(stage_total.values())
+        rows.append(["**all stages**", "-", "-", f"**{total:.0f}** ({total / 60:.1f} min)"])
     return rows
 
 
@@ -557,18 +573,21 @@ def write_report(
         trs = [r for r in abl if r["task"] == task]
         table_rows = []
         panels: list[tuple[str, list[tuple[str, Cell]]]] = []
+        main_rs = [r for r in trs if r["variant"] == ref and all(r[k] == base[k] for k in base)]
+        main_cell = cell(main_rs) if main_rs else None
         for title, key, values, fmt in dims:
             plot_rows = []
             for val in values:
                 want = {**base, key: val}
                 rs = [r for r in trs if r["variant"] == ref and all(r[k] == want[k] for k in base)]
                 if not rs:
-                    table_rows.append([title, fmt(val), 0, "-", "-"])
+                    table_rows.append([title, fmt(val), 0, "-", "-", "-"])
                     continue
                 c = cell(rs)
                 table_rows.append(
-                    [title, fmt(val), c["n"], _fmt_cell(c), f"{c['reward_mean']:.3f}"]
-                )
+                    [title, fmt(val), c["n"], _fmt_cell(c), f"{c['reward_mean']:.3f}",
+                     _fmt_vs_main(c, main_cell, val == base[key])]
+                )  # fmt: skip
                 plot_rows.append((fmt(val), c))
                 summary["ablations"].setdefault(task, []).append(
                     {"ablation": key, "value": val, **_jsonable(c)}
@@ -581,10 +600,13 @@ def write_report(
             if v == "mlp_fusion" and ref != "avid":
                 label = "MLP (scratch audio)"
             if not rs:
-                table_rows.append(["fusion", label, 0, "-", "-"])
+                table_rows.append(["fusion", label, 0, "-", "-", "-"])
                 continue
             c = cell(rs)
-            table_rows.append(["fusion", label, c["n"], _fmt_cell(c), f"{c['reward_mean']:.3f}"])
+            table_rows.append(
+                ["fusion", label, c["n"], _fmt_cell(c), f"{c['reward_mean']:.3f}",
+                 _fmt_vs_main(c, main_cell, v == ref)]
+            )  # fmt: skip
             plot_rows.append((label, c))
             summary["ablations"].setdefault(task, []).append(
                 {"ablation": "fusion", "value": v, **_jsonable(c)}
@@ -596,7 +618,27 @@ def write_report(
         lines.append(f"### {task}")
         lines.append("")
         lines.append(
-            _md_table(["ablation", "value", "rollouts", "success %", "reward"], table_rows)
+            _md_table(
+                ["ablation", "value", "rollouts", "success %", "reward", "vs main [95 % CI]"],
+                table_rows,
+            )
+        )
+        lines.append("")
+        resolved = [f"{r[0]} {r[1]}" for r in table_rows if r[5].endswith("*")]
+        lines.append(
+            "'vs main' is the row's success minus the main setting's, in points, with "
+            "Newcombe's 95 % interval; * marks an interval that excludes zero. "
+            + (
+                f"Resolved at this number of rollouts: {', '.join(resolved)}."
+                if resolved
+                else "No difference is resolved at this number of rollouts."
+            )
+            + (
+                " With one training seed the interval covers the rollouts' noise only, not the "
+                "spread between training runs (the main table's 'seeds' column shows that spread)."
+                if len(pre["ablation_seeds"]) == 1
+                else ""
+            )
         )
         lines.append("")
     if grid:
@@ -628,6 +670,15 @@ def write_report(
             _md_table(
                 ["stage", "items (eval: rollouts)", "mean s per item", "stage total s"], trows
             )
+        )
+    runs = [t for t in run["timings"] if t.get("stage") == "run"]
+    if runs:
+        total = sum(float(t["wall_s"]) for t in runs)
+        lines.append("")
+        lines.append(
+            f"End to end: {total / 60:.1f} min of `ht evidence run` in {len(runs)} "
+            f"invocation(s) (stages {', '.join(sorted({t['name'] for t in runs}))}), the "
+            "report not included."
         )
     rwall = [float(r["wall_s"]) for r in run["rollouts"] if r.get("wall_s") is not None]
     rsim = [float(r["sim_time_s"]) for r in run["rollouts"] if r.get("sim_time_s") is not None]
