@@ -759,3 +759,63 @@ def test_act_bad_fields_get_4xx_json_naming_the_field(server, episodes):
         assert field.split("[")[0] in (err.get("field") or "") + err["message"], (field, err)
     r = httpx.post(server + "/v1/act", content=wire.pack(ok), headers=MSGPACK)
     assert r.status_code == 200
+
+
+def _gauge(url: str, name: str) -> float:
+    for line in httpx.get(url + "/metrics").text.splitlines():
+        if line.startswith(name + " "):
+            return float(line.split()[1])
+    raise AssertionError(f"{name} not in /metrics")
+
+
+@pytest.mark.parametrize("mode", ["sessions", "off"])
+def test_keep_warm_spins_only_while_a_session_is_open(bundle, mode):
+    import os
+
+    app = create_app(Settings(bundle=bundle[3], keep_warm=mode))
+    warm = app.state.ht.keep_warm
+    expected = max(1, os.cpu_count() or 1) if mode == "sessions" else 0
+    with serve_in_thread(app) as url:
+        wait_ready(url)
+        assert _gauge(url, "ht_keep_warm_threads") == 0.0
+
+        async def session() -> tuple[float, int, int]:
+            async with websockets.connect(_ws_url(url)) as ws:
+                await ws.send(_hello())
+                assert wire.unpack(await ws.recv())["type"] == "welcome"
+                first = warm.rounds
+                await asyncio.sleep(0.2)
+                return _gauge(url, "ht_keep_warm_threads"), first, warm.rounds
+
+        threads, first, later = asyncio.run(session())
+        assert threads == expected and warm.running in (0, expected)
+        if mode == "sessions":
+            assert later > first  # the spinners did work while the session was open
+        deadline = time.monotonic() + 5
+        while warm.running and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert warm.running == 0 and _gauge(url, "ht_keep_warm_threads") == 0.0
+
+
+def test_keep_warm_counts_sessions_and_checks_its_setting():
+    from ht_service.server.warm import KeepWarm
+
+    warm = KeepWarm("sessions", threads=1)
+    warm.acquire()
+    warm.acquire()
+    warm.release()
+    assert warm.running == 1  # one session still open
+    warm.release()
+    assert warm.running == 0
+    always = KeepWarm("always", threads=1)
+    always.start()
+    always.release()  # sessions do not turn "always" off
+    assert always.running == 1
+    always.shutdown()
+    assert always.running == 0
+    with pytest.raises(ValueError, match="HT_KEEP_WARM must be one of off, sessions, always"):
+        Settings.from_env({"HT_KEEP_WARM": "turbo"})
+    assert Settings.from_env({"HT_KEEP_WARM": "Always"}).keep_warm == "always"
+    assert Settings.from_env({}).keep_warm == "sessions"
+    with pytest.raises(ValueError, match="keep-warm mode"):
+        KeepWarm("turbo")

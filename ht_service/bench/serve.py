@@ -188,14 +188,30 @@ def bench_cached_tick(bundle: Path, episode: Path, threads: int, reps: int) -> d
     }
 
 
-def bench_compute_floor(bundle: Path, threads: int, ticks: int = 150) -> dict[str, Any]:
+def bench_compute_floor(
+    bundle: Path, threads: int, ticks: int = 150, keep_warm: bool = False
+) -> dict[str, Any]:
     """The chunk's own work with no server around it: one new frame through the vision encoder,
     one audio window through the audio encoder, the fusion head, paced as the ticks of (c) are
     (one every 66.7 ms, idle between). No network, queue or JPEG decode: a chunk in (c) cannot
-    be faster than this on the same machine, so its p99 bounds what (c) can reach."""
+    be faster than this on the same machine, so its p99 bounds what (c) can reach.
+    ``keep_warm``: with the server's idle-priority spinners running (ht_service/server/warm.py).
+    """
     from ht_service.runtime import BundlePolicy
+    from ht_service.server.warm import KeepWarm
 
-    policy = BundlePolicy(bundle, threads=threads, verify=False)
+    warm = KeepWarm("always" if keep_warm else "off")
+    warm.start()
+    try:
+        return _compute_floor(BundlePolicy(bundle, threads=threads, verify=False), ticks) | {
+            "threads": threads,
+            "keep_warm_threads": warm.running,
+        }
+    finally:
+        warm.shutdown()
+
+
+def _compute_floor(policy: Any, ticks: int) -> dict[str, Any]:
     policy.warm_up()
     rng = np.random.default_rng(0)
     crop = policy.manifest["image"]["crop"]
@@ -222,7 +238,7 @@ def bench_compute_floor(bundle: Path, threads: int, ticks: int = 150) -> dict[st
         ):
             parts[k].append(dt * 1e3)
         time.sleep(max(0.0, next_tick - time.perf_counter()))
-    out: dict[str, Any] = {"threads": threads, "ticks": ticks}
+    out: dict[str, Any] = {"ticks": ticks}
     for k, xs in parts.items():
         out[k] = {"p50_ms": _pct(xs, 50), "p99_ms": _pct(xs, 99)}
     out["total_p99_fraction_of_budget"] = out["total"]["p99_ms"] / BUDGET_MS
@@ -338,6 +354,7 @@ def bench_sessions(
     threads: int,
     workers: int,
     mode: str = "request",
+    keep_warm: str = "sessions",
 ) -> dict[str, Any]:
     from ht_service.episodes import EpisodeReader
 
@@ -350,6 +367,7 @@ def bench_sessions(
         HT_ORT_THREADS=str(threads),
         HT_INFER_WORKERS=str(workers),
         HT_MAX_SESSIONS="64",
+        HT_KEEP_WARM=keep_warm,
     )
     env.pop("HT_TOKEN", None)
     proc = subprocess.Popen(
@@ -406,7 +424,7 @@ def bench_sessions(
             }
         return {
             "budget_ms": BUDGET_MS,
-            "server": {"ort_threads": threads, "infer_workers": workers},
+            "server": {"ort_threads": threads, "infer_workers": workers, "keep_warm": keep_warm},
             "mode": mode,
             "duration_s": duration_s,
             "results": results,
@@ -417,6 +435,30 @@ def bench_sessions(
             proc.wait(timeout=10)
         if proc.poll() is None:
             proc.kill()
+
+
+def _print_c(mode: str, floor: dict[str, Any], c: dict[str, Any]) -> None:
+    def ms(k: str) -> str:
+        return f"{floor[k]['p50_ms']:.1f} / {floor[k]['p99_ms']:.1f}"
+
+    print(f"(c) HT_KEEP_WARM={mode}")
+    print(
+        f"(c) floor, the chunk's encoders and head alone ({floor['threads']} threads, paced at "
+        f"15 Hz, {floor['keep_warm_threads']} keep-warm threads), p50 / p99 ms: vision "
+        f"{ms('vision')}, audio {ms('audio')}, head {ms('head')}; all {ms('total')} "
+        f"({floor['total_p99_fraction_of_budget']:.2f} of 66.7 ms at p99)"
+    )
+    print(f"(c) mode {c['mode']}, server {c['server']}, {c['duration_s']} s per count")
+    for r in c["results"].values():
+        print(
+            f"(c) {r['sessions']} session(s) at 30 Hz, h=2: p50 {r['p50_ms']:.1f} ms "
+            f"({r['p50_fraction_of_budget']:.2f} of 66.7 ms), p99 {r['p99_ms']:.1f} ms "
+            f"({r['p99_fraction_of_budget']:.2f}); {r['chunks']}/{r['chunks_expected']} "
+            f"chunks, {r['skipped_ticks']} skipped ticks, "
+            f"errors {r['error_codes'] or 0}, {r['unanswered']} unanswered, "
+            f"load {r['load_average_1min']:.1f}"
+        )
+        print(f"    server timings (median): {r['server_timings_median_ms']}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -434,6 +476,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--server-threads", type=int, default=None,
         help="server ONNX Runtime threads (default: the server's, min(4, CPUs))",
+    )  # fmt: skip
+    parser.add_argument(
+        "--keep-warm", default="off,sessions",
+        help="(c): the server's HT_KEEP_WARM modes to compare (default off,sessions)",
     )  # fmt: skip
     parser.add_argument("--cache", default=None, help="folder for the exported paper bundle")
     parser.add_argument("--parts", default="abc", help="which parts to run (default abc)")
@@ -466,15 +512,25 @@ def main(argv: list[str] | None = None) -> int:
     if "c" in args.parts:
         counts = [int(x) for x in args.sessions.split(",") if x]
         server_threads = args.server_threads or default_threads()
-        out["c_compute_floor"] = bench_compute_floor(bundle, server_threads)
-        out["c_ws_sessions"] = bench_sessions(
-            bundle, episodes[0], counts, args.duration, server_threads, args.workers, args.mode
-        )
+        modes = [m.strip() for m in args.keep_warm.split(",") if m.strip()]
+        from ht_service.server.warm import KEEP_WARM_MODES
+
+        if not modes or any(m not in KEEP_WARM_MODES for m in modes):
+            parser.error(f"--keep-warm takes modes among {KEEP_WARM_MODES}, got {args.keep_warm!r}")
+        out["c"] = {}
+        for m in modes:  # each mode: the floor, then the sessions, on the same machine state
+            out["c"][m] = {
+                "floor": bench_compute_floor(bundle, server_threads, keep_warm=m != "off"),
+                "ws_sessions": bench_sessions(
+                    bundle, episodes[0], counts, args.duration, server_threads, args.workers,
+                    args.mode, keep_warm=m,
+                ),
+            }  # fmt: skip
     if args.json:
         print(json.dumps(out, indent=2))
     else:
         print(f"model: {args.model}, {out['model']['parameters'] / 1e6:.1f} M parameters")
-    a, b, c = out.get("a_ort_vs_torch"), out.get("b_cached_tick"), out.get("c_ws_sessions")
+    a, b = out.get("a_ort_vs_torch"), out.get("b_cached_tick")
     if not args.json and a:
         print(
             f"(a) full forward, {a['threads']} threads, median (min): torch eager "
@@ -490,29 +546,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{b['cached_tick']['median_ms']:.1f} ({b['cached_tick']['min_ms']:.1f}) ms -> "
             f"{b['ratio_median']:.2f}x ({b['ratio_min']:.2f}x) cheaper"
         )
-    floor = out.get("c_compute_floor")
-    if not args.json and floor:
-        print(
-            f"(c) floor, the chunk's encoders and head alone ({floor['threads']} threads, "
-            f"paced at 15 Hz): vision p50 {floor['vision']['p50_ms']:.1f} / p99 "
-            f"{floor['vision']['p99_ms']:.1f} ms, audio {floor['audio']['p50_ms']:.1f} / "
-            f"{floor['audio']['p99_ms']:.1f}, head {floor['head']['p50_ms']:.1f} / "
-            f"{floor['head']['p99_ms']:.1f}; all {floor['total']['p50_ms']:.1f} / "
-            f"{floor['total']['p99_ms']:.1f} ms ({floor['total_p99_fraction_of_budget']:.2f} "
-            "of 66.7 ms at p99)"
-        )
-    if not args.json and c:
-        print(f"(c) mode {c['mode']}, server {c['server']}, {c['duration_s']} s per count")
-        for r in c["results"].values():
-            print(
-                f"(c) {r['sessions']} session(s) at 30 Hz, h=2: p50 {r['p50_ms']:.1f} ms "
-                f"({r['p50_fraction_of_budget']:.2f} of 66.7 ms), p99 {r['p99_ms']:.1f} ms "
-                f"({r['p99_fraction_of_budget']:.2f}); {r['chunks']}/{r['chunks_expected']} "
-                f"chunks, {r['skipped_ticks']} skipped ticks, "
-                f"errors {r['error_codes'] or 0}, {r['unanswered']} unanswered, "
-                f"load {r['load_average_1min']:.1f}"
-            )
-            print(f"    server timings (median): {r['server_timings_median_ms']}")
+    for m, part in ({} if args.json else out.get("c", {})).items():
+        _print_c(m, part["floor"], part["ws_sessions"])
     return 0
 
 

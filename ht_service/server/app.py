@@ -62,6 +62,9 @@ class ServiceState:
         self.ready = False
         self.not_ready_reason = "loading the bundle"
         self.sessions = 0
+        from ht_service.server.warm import KeepWarm
+
+        self.keep_warm = KeepWarm(settings.keep_warm, gauge=self.metrics.keep_warm_threads)
         self.audio_window_s: float | None = None
         self.started = time.time()
         self.jobs: Any = None
@@ -205,9 +208,11 @@ def create_app(
         state.jobs = JobManager(state)
         loader = threading.Thread(target=state.load, name="ht-load", daemon=True)
         loader.start()
+        state.keep_warm.start()
         try:
             yield
         finally:
+            state.keep_warm.shutdown()
             state.jobs.shutdown()
             state.pool.shutdown()
 

@@ -58,6 +58,9 @@ class Metrics:
             registry=r,
         )
         self.sessions = Gauge("ht_sessions", "Open WebSocket streaming sessions", registry=r)
+        self.keep_warm_threads = Gauge(
+            "ht_keep_warm_threads", "Idle-priority keep-warm spinner threads running", registry=r
+        )
         self.requests_total = Counter(
             "ht_requests_total", "HTTP requests", ["endpoint", "status"], registry=r
         )

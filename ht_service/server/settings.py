@@ -69,6 +69,7 @@ class Settings:
     score_batch: int = 16  # HT_SCORE_BATCH: steps per batched forward in scoring
     debug_infer_delay_s: float = 0.0  # HT_DEBUG_INFER_DELAY_S: testing only, slows inference
     verify_bundle: bool = True  # HT_VERIFY_BUNDLE: re-check hashes at load
+    keep_warm: str = "sessions"  # HT_KEEP_WARM: off | sessions | always (server/warm.py)
     extra: Mapping[str, str] = field(default_factory=dict)
 
     @classmethod
@@ -118,6 +119,16 @@ class Settings:
             kw["data_root"] = Path(e["HT_DATA_ROOT"]).expanduser()
         if "HT_VERIFY_BUNDLE" in e:
             kw["verify_bundle"] = _bool("HT_VERIFY_BUNDLE", e["HT_VERIFY_BUNDLE"])
+        if e.get("HT_KEEP_WARM"):
+            from ht_service.server.warm import KEEP_WARM_MODES
+
+            mode = e["HT_KEEP_WARM"].strip().lower()
+            if mode not in KEEP_WARM_MODES:
+                raise ValueError(
+                    f"HT_KEEP_WARM must be one of {', '.join(KEEP_WARM_MODES)}, "
+                    f"got {e['HT_KEEP_WARM']!r}"
+                )
+            kw["keep_warm"] = mode
         return cls(**kw)  # type: ignore[arg-type]
 
     def public(self) -> dict[str, object]:

@@ -134,6 +134,7 @@ class StreamHandler:
             if self._counted:
                 self.state.sessions -= 1
                 self.metrics.sessions.dec()
+                self.state.keep_warm.release()
 
     async def _close(self, code: int, reason: str) -> None:
         if code not in (1000, 1001):
@@ -212,6 +213,7 @@ class StreamHandler:
             )
         state.sessions += 1
         self.metrics.sessions.inc()
+        state.keep_warm.acquire()
         self._counted = True
 
         msg = await self._receive(self.settings.hello_timeout_s, "no hello message in time")

@@ -15,6 +15,7 @@ pub mod error;
 pub mod frontend;
 pub mod resample;
 pub mod spectrum;
+pub mod warm;
 
 pub use clock::CaptureClock;
 pub use decode::{Decoding, Samples};
@@ -22,3 +23,4 @@ pub use error::{DspError, ErrorKind, Result};
 pub use frontend::{batch, Stream, WindowInfo};
 pub use resample::{resample_full, ResampleKernel, Resampler};
 pub use spectrum::{Compression, Engine, Filterbank, MelScale, SpecConfig};
+pub use warm::KeepWarm;

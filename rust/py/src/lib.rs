@@ -5,8 +5,8 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
 use ht_dsp::{
-    batch, resample_full, Compression, Decoding, DspError, Engine, ErrorKind, Filterbank, MelScale,
-    ResampleKernel, Resampler, Samples, SpecConfig, Stream,
+    batch, resample_full, Compression, Decoding, DspError, Engine, ErrorKind, Filterbank, KeepWarm,
+    MelScale, ResampleKernel, Resampler, Samples, SpecConfig, Stream,
 };
 use numpy::ndarray::{Array1, Array3, Array4};
 use numpy::{
@@ -524,11 +524,47 @@ impl NativeStream {
     }
 }
 
+/// Idle-priority spinner threads that keep the CPUs busy between a robot's ticks (see
+/// `ht_dsp::warm`); `ht_service.server.warm` starts them while streaming sessions are open.
+#[pyclass(module = "ht_service._native")]
+struct NativeKeepWarm {
+    inner: KeepWarm,
+}
+
+#[pymethods]
+impl NativeKeepWarm {
+    #[new]
+    fn new(py: Python<'_>, threads: i64) -> PyResult<Self> {
+        let n = nonneg_usize(threads, "threads")?;
+        let inner = py.detach(|| KeepWarm::start(n)).map_err(to_py)?;
+        Ok(NativeKeepWarm { inner })
+    }
+
+    /// Stops and joins every thread (idempotent).
+    fn stop(&mut self, py: Python<'_>) {
+        let inner = &mut self.inner;
+        py.detach(|| inner.stop());
+    }
+
+    /// Spinner threads running.
+    #[getter]
+    fn threads(&self) -> usize {
+        self.inner.threads()
+    }
+
+    /// Rounds of work done so far (grows only while CPU time is otherwise idle).
+    #[getter]
+    fn rounds(&self) -> u64 {
+        self.inner.rounds()
+    }
+}
+
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<NativeConfig>()?;
     m.add_class::<NativeStream>()?;
     m.add_class::<NativeResampler>()?;
+    m.add_class::<NativeKeepWarm>()?;
     m.add_function(wrap_pyfunction!(spectrogram_batch, m)?)?;
     m.add_function(wrap_pyfunction!(resample, m)?)?;
     Ok(())
