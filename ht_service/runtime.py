@@ -28,6 +28,7 @@ __all__ = [
     "ActResult",
     "BundlePolicy",
     "default_threads",
+    "default_workers",
     "frame_indices",
     "select_frame_indices",
 ]
@@ -36,6 +37,14 @@ __all__ = [
 def default_threads() -> int:
     """ONNX Runtime intra-op threads when none is configured: the CPU count, at most 4."""
     return max(1, min(4, os.cpu_count() or 1))
+
+
+def default_workers(threads: int) -> int:
+    """Server inference workers when none is configured: as many as fill the CPUs at ``threads``
+    each (1 on a 2-core machine). More would put two jobs' threads on one core, and a parallel
+    operator then waits for its descheduled thread: on 2 cores, 2 workers x 2 threads gave a
+    1-session p99 of 40-45 ms where 1 x 2 gave 30 ms (`python -m ht_service.bench serve`)."""
+    return max(1, (os.cpu_count() or 1) // max(1, int(threads)))
 
 
 def frame_indices(

@@ -68,6 +68,19 @@ def test_server_sessions_use_default_threads_and_sleep_when_idle() -> None:
         opts = sess.get_session_options()
         assert opts.intra_op_num_threads == policy.threads
         assert opts.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+    # workers fill the CPUs at that many threads each, never more (1 on a 2-core machine)
+    from ht_service.runtime import default_workers
+    from ht_service.server.app import create_app
+
+    cpus = max(1, os.cpu_count() or 1)
+    state = create_app(Settings.from_env({})).state.ht
+    assert state.infer_workers == state.pool.workers == default_workers(policy.threads)
+    assert state.infer_workers == max(1, cpus // policy.threads)
+    assert state.infer_workers * state.ort_threads <= max(cpus, state.ort_threads)
+    state.pool.shutdown()
+    state = create_app(Settings.from_env({"HT_INFER_WORKERS": "3"})).state.ht
+    assert state.pool.workers == 3
+    state.pool.shutdown()
     pinned = _default_policy_factory(DEFAULT_BUNDLE_DIR, Settings.from_env({"HT_ORT_THREADS": "3"}))
     assert pinned.threads == 3
     assert pinned._graphs["vision"].get_session_options().intra_op_num_threads == 3

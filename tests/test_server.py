@@ -112,6 +112,9 @@ def test_health_ready_model(server, bundle):
     assert model["horizon"] == 8 and model["frame_offsets"] == [-45, -30, -15, 0]
     assert model["serving"]["default_bundle"] is False
     assert model["serving"]["bundle_id"] == ready["bundle_id"]
+    compute = model["serving"]["compute"]
+    assert compute["keep_warm"] == "sessions" and compute["infer_workers"] >= 1
+    assert compute["ort_threads"] >= 1
     assert model["frontend"]["norm_mean"] is not None  # the training normalisation travels
 
 

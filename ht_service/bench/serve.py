@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from ht_service.runtime import default_threads
+from ht_service.runtime import default_threads, default_workers
 
 BUDGET_MS = 2 / 30.0 * 1e3  # h = 2 steps at 30 Hz
 
@@ -468,7 +468,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reps", type=int, default=20)
     parser.add_argument("--duration", type=float, default=8.0, help="seconds per session count")
     parser.add_argument("--sessions", default="1,4,8")
-    parser.add_argument("--workers", type=int, default=2, help="server inference workers")
+    parser.add_argument(
+        "--workers", type=int, default=None,
+        help="server inference workers (default: the server's, CPUs // threads)",
+    )  # fmt: skip
     parser.add_argument(
         "--mode", choices=("request", "tick"), default="request",
         help="(c): the client asks for each chunk, or the server ticks every h = 2 steps",
@@ -512,6 +515,7 @@ def main(argv: list[str] | None = None) -> int:
     if "c" in args.parts:
         counts = [int(x) for x in args.sessions.split(",") if x]
         server_threads = args.server_threads or default_threads()
+        workers = args.workers or default_workers(server_threads)
         modes = [m.strip() for m in args.keep_warm.split(",") if m.strip()]
         from ht_service.server.warm import KEEP_WARM_MODES
 
@@ -522,7 +526,7 @@ def main(argv: list[str] | None = None) -> int:
             out["c"][m] = {
                 "floor": bench_compute_floor(bundle, server_threads, keep_warm=m != "off"),
                 "ws_sessions": bench_sessions(
-                    bundle, episodes[0], counts, args.duration, server_threads, args.workers,
+                    bundle, episodes[0], counts, args.duration, server_threads, workers,
                     args.mode, keep_warm=m,
                 ),
             }  # fmt: skip

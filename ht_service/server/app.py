@@ -30,11 +30,10 @@ PolicyFactory = Callable[[Path, Settings], Any]
 def _default_policy_factory(bundle_dir: Path, settings: Settings) -> Any:
     from ht_service.runtime import BundlePolicy
 
-    # default: every worker gets min(4, CPUs) intra-op threads. Idle ORT threads sleep (see
-    # runtime._session), so the two default workers share the cores instead of fighting for
-    # them, and a chunk's encoders use every core when they are the only work (on 2 cores this
-    # cut the 1-session p50 by ~7 ms against 1 thread per worker; `python -m ht_service.bench
-    # serve --parts c --workers N --server-threads N` compares)
+    # default: min(4, CPUs) intra-op threads per graph, and as many workers as fill the CPUs
+    # at that (runtime.default_workers): a chunk's encoders use every core, and no two jobs'
+    # threads share one (`python -m ht_service.bench serve --parts c --workers N
+    # --server-threads N` compares)
     return BundlePolicy(bundle_dir, threads=settings.ort_threads, verify=False)
 
 
@@ -51,8 +50,12 @@ class ServiceState:
     def __init__(self, settings: Settings, policy_factory: PolicyFactory | None = None) -> None:
         self.settings = settings
         self.metrics = Metrics()
+        from ht_service.runtime import default_threads, default_workers
+
+        self.ort_threads = settings.ort_threads or default_threads()
+        self.infer_workers = settings.infer_workers or default_workers(self.ort_threads)
         self.pool = InferencePool(
-            settings.infer_workers, settings.max_queue, self.metrics, settings.debug_infer_delay_s
+            self.infer_workers, settings.max_queue, self.metrics, settings.debug_infer_delay_s
         )
         self.policy_factory = policy_factory or _default_policy_factory
         self.default_bundle = settings.bundle is None
@@ -292,6 +295,11 @@ def create_app(
                 "max_upload_bytes": settings.max_upload_bytes,
                 "max_frame_pixels": settings.max_frame_pixels,
                 "max_sessions": settings.max_sessions,
+            },
+            "compute": {
+                "infer_workers": state.infer_workers,
+                "ort_threads": state.ort_threads,
+                "keep_warm": settings.keep_warm,
             },
         }
         return out

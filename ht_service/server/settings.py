@@ -58,7 +58,7 @@ class Settings:
     max_frame_pixels: int = 4096 * 4096  # HT_MAX_FRAME_PIXELS
     max_sessions: int = 16  # HT_MAX_SESSIONS
     max_queue: int = 64  # HT_MAX_QUEUE: inference jobs waiting for a worker
-    infer_workers: int = 2  # HT_INFER_WORKERS: inference thread pool size
+    infer_workers: int | None = None  # HT_INFER_WORKERS (None: CPUs // threads per graph)
     ort_threads: int | None = None  # HT_ORT_THREADS: threads per graph (None: min(4, CPUs))
     hello_timeout_s: float = 10.0  # HT_HELLO_TIMEOUT_S
     session_idle_s: float = 60.0  # HT_SESSION_IDLE_S

@@ -44,11 +44,14 @@ class KeepWarm:
     @property
     def running(self) -> int:
         """Spinner threads running now."""
-        return 0 if self._native is None else int(self._native.threads)
+        native = self._native  # read once: another thread may be turning them off
+        return 0 if native is None else int(native.threads)
 
     @property
     def rounds(self) -> int:
-        return 0 if self._native is None else int(self._native.rounds)
+        """Rounds of work the running spinners have done (0 when off)."""
+        native = self._native
+        return 0 if native is None else int(native.rounds)
 
     def _set(self, on: bool) -> None:
         if on and self._native is None and self.unavailable is None:

@@ -526,9 +526,17 @@ impl NativeStream {
 
 /// Idle-priority spinner threads that keep the CPUs busy between a robot's ticks (see
 /// `ht_dsp::warm`); `ht_service.server.warm` starts them while streaming sessions are open.
-#[pyclass(module = "ht_service._native")]
+#[pyclass(module = "ht_service._native", frozen)]
 struct NativeKeepWarm {
-    inner: KeepWarm,
+    // a Mutex, not &mut self: `stop` runs without the GIL while other threads may read
+    inner: Mutex<KeepWarm>,
+}
+
+impl NativeKeepWarm {
+    fn lock(&self) -> std::sync::MutexGuard<'_, KeepWarm> {
+        // a panic cannot happen while the lock is held; recover the value if one ever did
+        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+    }
 }
 
 #[pymethods]
@@ -537,25 +545,26 @@ impl NativeKeepWarm {
     fn new(py: Python<'_>, threads: i64) -> PyResult<Self> {
         let n = nonneg_usize(threads, "threads")?;
         let inner = py.detach(|| KeepWarm::start(n)).map_err(to_py)?;
-        Ok(NativeKeepWarm { inner })
+        Ok(NativeKeepWarm {
+            inner: Mutex::new(inner),
+        })
     }
 
     /// Stops and joins every thread (idempotent).
-    fn stop(&mut self, py: Python<'_>) {
-        let inner = &mut self.inner;
-        py.detach(|| inner.stop());
+    fn stop(&self, py: Python<'_>) {
+        py.detach(|| self.lock().stop());
     }
 
     /// Spinner threads running.
     #[getter]
     fn threads(&self) -> usize {
-        self.inner.threads()
+        self.lock().threads()
     }
 
     /// Rounds of work done so far (grows only while CPU time is otherwise idle).
     #[getter]
     fn rounds(&self) -> u64 {
-        self.inner.rounds()
+        self.lock().rounds()
     }
 }
 
