@@ -412,3 +412,34 @@ def test_estimate_extrapolates_measured_unit_costs(tmp_path):
     assert cpu["unit_costs"]["rollout_s_per_sim_s"] == pytest.approx(0.5)  # 10 cpu s / 20 sim s
     with pytest.raises(ValueError, match="basis"):
         unit_costs(out, "gpu")
+
+
+def test_estimate_scales_training_start_up_by_the_steps_a_run_loaded(tmp_path):
+    """A run trained on every 10th step (plan.json) loaded 10 demonstration steps per training
+    sample: its start-up cost per step is a tenth of the per-sample figure, and a target at the
+    same stride gets back the measured time (the bug this catches tripled compact's estimate)."""
+    from ht_service.evidence.estimate import estimate, unit_costs
+
+    out = tmp_path / "strided"
+    out.mkdir()
+    (out / "plan.json").write_text(json.dumps({"train_step_stride_applied": 10}))
+    # start-up 1 s + 0.002 s per loaded step; 0.01 s per sample-epoch, 2 epochs
+    for n in (100, 200):
+        wall = 2 * 0.01 * n + 1.0 + 0.002 * n * 10
+        append_jsonl(
+            out / "timings.jsonl",
+            {"stage": "train", "name": f"r{n}", "ok": True, "n_train_samples": n,
+             "epoch_s": [0.01 * n, 0.01 * n], "wall_s": wall},
+        )  # fmt: skip
+    u = unit_costs(out)
+    assert u["train_stride_measured"] == 10
+    assert u["train_overhead_s"] == pytest.approx(1.0)
+    assert u["train_overhead_s_per_sample"] == pytest.approx(0.002)
+    target = Preset(name="t", demos={"spatula": 4}, seeds=(0,), epochs=2, train_step_stride=10)
+    est = estimate(out, target, step_stride=10)
+    from ht_service.evidence.estimate import VAL_FRACTION
+
+    # training steps of the 6 runs: 4 variants at 100 % (4 demos), scratch at 50 % and 150 %
+    per_run = [(1 - VAL_FRACTION) * d * 300 for d in (4, 4, 4, 4, 2, 6)]
+    want = sum(1.0 + 0.002 * s + 2 * 0.01 * s / 10 for s in per_run)
+    assert est["stages_s"]["train"] == pytest.approx(want, abs=0.1)

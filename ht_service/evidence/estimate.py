@@ -14,6 +14,7 @@ only shorten it).
 
 from __future__ import annotations
 
+import json
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -73,8 +74,14 @@ def unit_costs(out: str | Path, basis: str = "wall") -> dict[str, Any]:
         sum(r["epoch_s"]) * scale(r) / (r["n_train_samples"] * len(r["epoch_s"])) for r in trains
     ]
     per_sample_epoch = float(np.median(rates)) if rates else 0.0
+    # start-up and data loading scale with the demonstration steps a run loads, which is
+    # n_train_samples times the stride it trained with (plan.json): the estimate applies this
+    # cost to the target's steps, whatever its stride
+    plan_path = Path(out) / "plan.json"
+    plan = json.loads(plan_path.read_text()) if plan_path.is_file() else {}
+    run_stride = max(1, int(plan.get("train_step_stride_applied") or 1))
     o_a, o_b = _fit(
-        [r["n_train_samples"] for r in trains],
+        [r["n_train_samples"] * run_stride for r in trains],
         [max(0.0, r[col] - sum(r["epoch_s"]) * scale(r)) for r in trains],
     )
     by_rows = [r for r in by["byola"] if r.get("windows") and r.get("epochs")]
@@ -103,7 +110,8 @@ def unit_costs(out: str | Path, basis: str = "wall") -> dict[str, Any]:
         else 300.0,
         "train_epoch_s_per_sample": per_sample_epoch,
         "train_overhead_s": o_a,
-        "train_overhead_s_per_sample": o_b,
+        "train_overhead_s_per_sample": o_b,  # per demonstration step loaded
+        "train_stride_measured": run_stride,
         "byola_startup_s": b_a,
         "byola_s_per_window_epoch": b_b,
         "export_s": mean("export"),
