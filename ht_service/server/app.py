@@ -30,10 +30,7 @@ PolicyFactory = Callable[[Path, Settings], Any]
 def _default_policy_factory(bundle_dir: Path, settings: Settings) -> Any:
     from ht_service.runtime import BundlePolicy
 
-    # default: min(4, CPUs) intra-op threads per graph, and as many workers as fill the CPUs
-    # at that (runtime.default_workers): a chunk's encoders use every core, and no two jobs'
-    # threads share one (`python -m ht_service.bench serve --parts c --workers N
-    # --server-threads N` compares)
+    # None: BundlePolicy's default, runtime.default_threads() (ServiceState resolves the same)
     return BundlePolicy(bundle_dir, threads=settings.ort_threads, verify=False)
 
 

@@ -9,19 +9,32 @@
 //! runnable thread (the model's, the event loop's, another program's) preempts them: they use
 //! only CPU time that would otherwise be idle, at the cost of power.
 
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc;
 use std::sync::Arc;
-use std::thread::JoinHandle;
 
 use crate::error::{DspError, Result};
 
-/// Running spinner threads; stopped (and joined) by [`KeepWarm::stop`] or on drop.
+/// Running spinner threads; [`KeepWarm::stop`] (or drop) tells them to end.
+///
+/// `stop` does not join: an idle-priority thread gets CPU only when nothing else wants it, so on
+/// a busy machine it can take a second to notice the flag (measured: 0.5-0.9 s with both cores
+/// busy), and the caller (the server's event loop, when the last session closes) must not wait
+/// for that. [`KeepWarm::threads`] counts the threads that have not ended yet.
 #[derive(Debug)]
 pub struct KeepWarm {
     stop: Arc<AtomicBool>,
     rounds: Arc<AtomicU64>,
-    threads: Vec<JoinHandle<()>>,
+    live: Arc<AtomicUsize>,
+}
+
+/// Decrements the live count when a spinner thread ends, however it ends.
+struct Live(Arc<AtomicUsize>);
+
+impl Drop for Live {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::Relaxed);
+    }
 }
 
 /// Lower the calling thread to `SCHED_IDLE` (Linux); an error names why it could not be done.
@@ -53,7 +66,7 @@ fn idle_priority() -> std::result::Result<(), String> {
 }
 
 impl KeepWarm {
-    /// Start `threads` spinners (1..=1024). Fails, with nothing left running, when a thread
+    /// Start `threads` spinners (1..=1024). Fails, with every thread told to end, when one
     /// cannot be given idle priority: a spinner at normal priority would take CPU from the work.
     pub fn start(threads: usize) -> Result<KeepWarm> {
         if threads == 0 || threads > 1024 {
@@ -61,17 +74,20 @@ impl KeepWarm {
                 "keep-warm threads must be in 1..=1024, got {threads}"
             )));
         }
-        let mut warm = KeepWarm {
+        let warm = KeepWarm {
             stop: Arc::new(AtomicBool::new(false)),
             rounds: Arc::new(AtomicU64::new(0)),
-            threads: Vec::with_capacity(threads),
+            live: Arc::new(AtomicUsize::new(0)),
         };
         let (tx, rx) = mpsc::channel();
         for i in 0..threads {
             let (stop, rounds, tx) = (warm.stop.clone(), warm.rounds.clone(), tx.clone());
+            warm.live.fetch_add(1, Ordering::Relaxed);
+            let live = Live(warm.live.clone());
             let spawned = std::thread::Builder::new()
                 .name(format!("ht-keep-warm-{i}"))
                 .spawn(move || {
+                    let _live = live;
                     let ok = idle_priority();
                     let started = ok.is_ok();
                     let _ = tx.send(ok);
@@ -88,38 +104,30 @@ impl KeepWarm {
                         rounds.fetch_add(1, Ordering::Relaxed);
                     }
                 });
-            match spawned {
-                Ok(handle) => warm.threads.push(handle),
-                Err(e) => {
-                    warm.stop();
-                    return Err(DspError::value(format!(
-                        "could not start a keep-warm thread: {e}"
-                    )));
-                }
+            // a thread that was not spawned dropped its `Live` with the closure
+            if let Err(e) = spawned {
+                warm.stop();
+                return Err(DspError::value(format!(
+                    "could not start a keep-warm thread: {e}"
+                )));
             }
         }
         drop(tx);
         for _ in 0..threads {
-            match rx.recv() {
-                Ok(Ok(())) => {}
-                Ok(Err(why)) => {
-                    warm.stop();
-                    return Err(DspError::value(why));
-                }
-                Err(_) => {
-                    warm.stop();
-                    return Err(DspError::value(
-                        "a keep-warm thread ended before it started",
-                    ));
-                }
-            }
+            let why = match rx.recv() {
+                Ok(Ok(())) => continue,
+                Ok(Err(why)) => why,
+                Err(_) => "a keep-warm thread ended before it started".to_string(),
+            };
+            warm.stop();
+            return Err(DspError::value(why));
         }
         Ok(warm)
     }
 
-    /// How many spinner threads are running.
+    /// Spinner threads that have not ended yet.
     pub fn threads(&self) -> usize {
-        self.threads.len()
+        self.live.load(Ordering::Relaxed)
     }
 
     /// Rounds of work done so far, over all threads (it grows only while CPU time is idle).
@@ -127,12 +135,9 @@ impl KeepWarm {
         self.rounds.load(Ordering::Relaxed)
     }
 
-    /// Stop and join every thread; idempotent.
-    pub fn stop(&mut self) {
+    /// Tell every thread to end, without waiting for them; idempotent.
+    pub fn stop(&self) {
         self.stop.store(true, Ordering::Relaxed);
-        for handle in self.threads.drain(..) {
-            let _ = handle.join();
-        }
     }
 }
 
@@ -145,7 +150,7 @@ impl Drop for KeepWarm {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::time::Duration;
+    use std::time::{Duration, Instant};
 
     #[test]
     fn rejects_bad_thread_counts() {
@@ -157,20 +162,18 @@ mod tests {
     #[cfg(target_os = "linux")]
     #[test]
     fn spins_at_idle_priority_and_stops() {
-        let mut warm = match KeepWarm::start(2) {
-            Ok(w) => w,
-            Err(e) => panic!(
-                "SCHED_IDLE is always allowed for own threads: {}",
-                e.message
-            ),
-        };
+        let warm = KeepWarm::start(2).expect("SCHED_IDLE is always allowed for own threads");
         assert_eq!(warm.threads(), 2);
         let before = warm.rounds();
         std::thread::sleep(Duration::from_millis(100));
         let during = warm.rounds();
         assert!(during > before, "the spinners did no work in 100 ms");
         warm.stop();
-        assert_eq!(warm.threads(), 0);
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while warm.threads() > 0 && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        assert_eq!(warm.threads(), 0, "the spinners did not end after stop");
         let after = warm.rounds();
         std::thread::sleep(Duration::from_millis(50));
         assert_eq!(warm.rounds(), after, "a spinner kept running after stop");

@@ -528,15 +528,7 @@ impl NativeStream {
 /// `ht_dsp::warm`); `ht_service.server.warm` starts them while streaming sessions are open.
 #[pyclass(module = "ht_service._native", frozen)]
 struct NativeKeepWarm {
-    // a Mutex, not &mut self: `stop` runs without the GIL while other threads may read
-    inner: Mutex<KeepWarm>,
-}
-
-impl NativeKeepWarm {
-    fn lock(&self) -> std::sync::MutexGuard<'_, KeepWarm> {
-        // a panic cannot happen while the lock is held; recover the value if one ever did
-        self.inner.lock().unwrap_or_else(|e| e.into_inner())
-    }
+    inner: KeepWarm,
 }
 
 #[pymethods]
@@ -545,26 +537,24 @@ impl NativeKeepWarm {
     fn new(py: Python<'_>, threads: i64) -> PyResult<Self> {
         let n = nonneg_usize(threads, "threads")?;
         let inner = py.detach(|| KeepWarm::start(n)).map_err(to_py)?;
-        Ok(NativeKeepWarm {
-            inner: Mutex::new(inner),
-        })
+        Ok(NativeKeepWarm { inner })
     }
 
-    /// Stops and joins every thread (idempotent).
-    fn stop(&self, py: Python<'_>) {
-        py.detach(|| self.lock().stop());
+    /// Tells every thread to end, without waiting for them (idempotent).
+    fn stop(&self) {
+        self.inner.stop();
     }
 
-    /// Spinner threads running.
+    /// Spinner threads that have not ended yet.
     #[getter]
     fn threads(&self) -> usize {
-        self.lock().threads()
+        self.inner.threads()
     }
 
     /// Rounds of work done so far (grows only while CPU time is otherwise idle).
     #[getter]
     fn rounds(&self) -> u64 {
-        self.lock().rounds()
+        self.inner.rounds()
     }
 }
 
