@@ -4,6 +4,10 @@ The control loop never waits on the network: `send_audio`, `send_frame` and `req
 `poll` only takes what has arrived. An asyncio loop in a background thread owns the socket and:
 
 - connects with the bearer token in the upgrade request, sends `hello`, waits for `welcome`;
+- names the robot in every upgrade request (`X-HT-Robot`: the robot id, or a random id fixed
+  for this client's lifetime), so a load balancer in front of several replicas sends the
+  session and all its reconnects to the same replica while it is up (docs/serving.md,
+  *Scale-out*), and records which replica served each connection (`X-HT-Replica`);
 - on any connection loss reconnects with exponential backoff (with a little jitter so a
   fleet does not reconnect in lockstep), and after every reconnect re-sends what a fresh
   session needs: the `hello`, the recent audio (the model's audio window plus a margin) and
@@ -24,10 +28,13 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import hashlib
 import logging
 import random
+import re
 import threading
 import time
+import uuid
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -42,6 +49,10 @@ PROTOCOL_VERSION = 1
 FATAL_CLOSE_CODES = frozenset({1003, 1009, 4400, 4401, 4409, 4422})
 AUDIO_DTYPES = ("int16", "uint16", "int32", "float32")
 DEFAULT_BUNDLE_FRAME_RATE_HZ = 30.0  # the paper's camera rate, which frame offsets count in
+SERVER_FRAME_MARGIN = 8  # frames the server keeps beyond the oldest offset (protocol.md 5.2)
+AFFINITY_HEADER = "X-HT-Robot"  # what a load balancer hashes on (ht_service.scale.haproxy)
+REPLICA_HEADER = "X-HT-Replica"  # which server process answered the upgrade
+_HEADER_SAFE = re.compile(r"^[\x21-\x7e]{1,128}$")
 
 
 class StreamFatalError(RuntimeError):
@@ -56,11 +67,16 @@ class StreamStats:
     chunks: int = 0
     stale_replies: int = 0
     resent_messages: int = 0
+    # pending requests failed at a reconnect because their observation was older than a fresh
+    # session can rebuild (see StreamClient._resend)
+    expired_on_reconnect: int = 0
     errors: collections.Counter = field(default_factory=collections.Counter)
     rtt_s: collections.deque = field(default_factory=lambda: collections.deque(maxlen=200))
     ping_rtt_s: collections.deque = field(default_factory=lambda: collections.deque(maxlen=50))
     clock_offset_s: float | None = None  # server_time - client wall time, from pings
     last_timings: dict = field(default_factory=dict)
+    # the server's X-HT-Replica of each connection, newest last (None: it did not say)
+    replicas: collections.deque = field(default_factory=lambda: collections.deque(maxlen=100))
 
     def rtt_quantile_ms(self, q: float) -> float | None:
         if not self.rtt_s:
@@ -111,6 +127,17 @@ def _floats(value: Any) -> tuple[float, ...] | None:
     if value is None:
         return None
     return tuple(float(v) for v in value)
+
+
+def affinity_key(robot_id: str | None) -> str:
+    """The `X-HT-Robot` value: the robot id when it is a plain header token (printable ASCII, no
+    spaces, at most 128 characters), else a digest of it; without an id, a random one (fixed
+    for the client object's lifetime, so its reconnects keep their replica)."""
+    if robot_id is None:
+        return f"anon-{uuid.uuid4().hex}"
+    if _HEADER_SAFE.match(robot_id):
+        return robot_id
+    return "sha256-" + hashlib.sha256(robot_id.encode("utf-8")).hexdigest()[:32]
 
 
 def _close_reason(exc: BaseException) -> str:
@@ -174,6 +201,7 @@ class StreamClient:
         self.mic_latency_s = float(mic_latency_s)
         self.channel_mask = None if channel_mask is None else [bool(m) for m in channel_mask]
         self.robot_id = robot_id
+        self.affinity_key = affinity_key(robot_id)
         self.backoff_initial_s = float(backoff_initial_s)
         self.backoff_max_s = float(backoff_max_s)
         self.connect_timeout_s = float(connect_timeout_s)
@@ -200,6 +228,9 @@ class StreamClient:
         # frame offsets at 30 Hz); the welcome then sets the exact figures.
         self._audio_history_s = 2.0 + self.history_margin_s
         self._frame_history_s = 1.8 + self.history_margin_s
+        # how far behind the newest frame an observation may be and still have all its frames
+        # on the server (protocol.md 5.2: it keeps (max|offset| + 8) frames at the bundle rate)
+        self._resend_horizon_s = SERVER_FRAME_MARGIN / DEFAULT_BUNDLE_FRAME_RATE_HZ
         self._max_block = 1 << 30
         self._latest: _Request | None = None
         self._next_id = 0
@@ -452,7 +483,7 @@ class StreamClient:
         from ht_service import wire
 
         connect = _websockets_connect()
-        headers = {}
+        headers = {AFFINITY_HEADER: self.affinity_key}
         if self.token is not None and not self.token_in_hello:
             headers["Authorization"] = f"Bearer {self.token}"
         try:
@@ -469,6 +500,9 @@ class StreamClient:
             )
             async with ws_cm as ws:
                 self._ws = ws
+                response = getattr(ws, "response", None)
+                replica = None if response is None else response.headers.get(REPLICA_HEADER)
+                self.stats.replicas.append(replica)
                 await ws.send(wire.pack(self._hello()))
                 raw = await asyncio.wait_for(ws.recv(), timeout=self.connect_timeout_s)
                 if isinstance(raw, str):
@@ -508,7 +542,7 @@ class StreamClient:
     def _apply_welcome(self, welcome: dict) -> None:
         window = float(welcome.get("audio_window_s") or 2.0)
         offsets = welcome.get("frame_offsets") or [-45]
-        span = max(abs(int(k)) for k in offsets) + 8
+        span = max(abs(int(k)) for k in offsets) + SERVER_FRAME_MARGIN
         # The offsets count frames at the bundle's frame rate (the rate it was trained at), not
         # this camera's: a 60 Hz camera still needs 1.5 s of frames for offset -45 of a 30 Hz
         # bundle. A server that does not say its rate: assume the paper's 30 Hz or this camera's,
@@ -521,6 +555,7 @@ class StreamClient:
             self.welcome = welcome
             self._audio_history_s = window + self.history_margin_s
             self._frame_history_s = span / float(bundle_rate) + self.history_margin_s
+            self._resend_horizon_s = SERVER_FRAME_MARGIN / float(bundle_rate)
             if limits.get("max_audio_block_samples"):
                 self._max_block = int(limits["max_audio_block_samples"])
             if limits.get("max_message_bytes"):
@@ -538,9 +573,16 @@ class StreamClient:
 
     async def _resend(self, ws) -> None:
         """A fresh session knows nothing: replay the recent sensor history, then the latest
-        unanswered request, before any live message."""
+        unanswered request, before any live message.
+
+        A request whose observation is older than the newest frame by more than the frames the
+        server keeps beyond the oldest offset (8 at the bundle rate) would be answered from a
+        truncated window (its oldest frames and audio already dropped by the new session), so
+        it is failed instead (`take_failed`, `stats.expired_on_reconnect`): the executor asks
+        again at once with a fresh observation."""
         from ht_service import wire
 
+        expired = False
         with self._lock:
             # Anything queued before this point is in the snapshot (or older than needed).
             while not self._outbox.empty():
@@ -550,6 +592,18 @@ class StreamClient:
             )
             self._resent_upto = self._seq
             latest = self._latest
+            frames = self._history["frame"]
+            if (
+                latest is not None
+                and not latest.answered
+                and frames
+                and frames[-1].time_s - latest.observation_time_s > self._resend_horizon_s
+            ):
+                latest.answered = True
+                self.stats.expired_on_reconnect += 1
+                self._failed.append(latest.request_id)
+                self._reply_event.set()
+                expired = True
             self._connected = True
             self.stats.connects += 1
             reconnect = self.stats.connects > 1
@@ -559,6 +613,12 @@ class StreamClient:
         if reconnect:
             self.stats.resent_messages += len(snapshot)
             log.info("stream: reconnected; re-sent %d recent messages", len(snapshot))
+        if expired:
+            log.info(
+                "stream: request %d expired during the outage (its observation is older than a "
+                "new session can rebuild); failed so a fresh one is asked",
+                latest.request_id,
+            )
         if latest is not None and not latest.answered:
             await self._send_act(ws, latest)
         self._connected_event.set()

@@ -13,6 +13,7 @@ COMMAND_MODULES = (
     "ht_service.episodes_cli",
     "ht_service.policy.cli",
     "ht_service.bundle_cli",
+    "ht_service.scale.cli",
     "client.sim.cli",
     "ht_service.evidence.cli",
 )

@@ -5,6 +5,8 @@ from __future__ import annotations
 import contextlib
 import hmac
 import logging
+import os
+import socket
 import threading
 import time
 from collections.abc import AsyncIterator, Callable
@@ -221,6 +223,36 @@ class ServiceState:
         return cap
 
 
+REPLICA_HEADER = b"x-ht-replica"
+
+
+def replica_id() -> str:
+    """This serving process, as `host:pid`: names the replica behind a load balancer."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+class _ReplicaHeader:
+    """Adds `X-HT-Replica: host:pid` to every HTTP response and WebSocket accept, so a client
+    behind a load balancer can tell which replica served it (docs/serving.md, *Scale-out*)."""
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+        self.value = replica_id().encode("latin-1", "replace")
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+
+        async def send_named(message: dict) -> None:
+            if message["type"] in ("http.response.start", "websocket.accept"):
+                headers = [*message.get("headers", ()), (REPLICA_HEADER, self.value)]
+                message = {**message, "headers": headers}
+            await send(message)
+
+        await self.app(scope, receive, send_named)
+
+
 class _QuietUvicornLog(logging.Filter):
     """uvicorn logs a traceback for a WebSocket text frame that is not UTF-8 (it closes the
     connection with 1007 itself): a client's fault, so one warning line without it. And when a
@@ -320,6 +352,7 @@ def create_app(
             )
             state.metrics.requests_total.labels(endpoint=endpoint, status=str(status)).inc()
 
+    app.add_middleware(_ReplicaHeader)
     # outermost of the app's middleware: writes to a connection the client has dropped
     app.add_middleware(QuietDisconnectMiddleware)
     auth = Depends(state.http_auth)
@@ -353,9 +386,12 @@ def create_app(
         if state.manifest is None:
             raise ApiError(503, "not_ready", state.not_ready_reason)
         from ht_service.bundle import bundle_id
+        from ht_service.policy.provenance import manifest_weights
         from ht_service.server.stream import PROTOCOL_VERSION
 
         out = dict(state.manifest)
+        # where each encoder's weights came from; derived for bundles that predate the field
+        out["weights"] = manifest_weights(out)
         out["serving"] = {
             "bundle_id": bundle_id(state.bundle_dir),
             "bundle_path": str(state.bundle_dir),
@@ -367,6 +403,7 @@ def create_app(
                 else None
             ),
             "ready": state.ready,
+            "replica": replica_id(),
             "protocol": PROTOCOL_VERSION,
             "audio_window_s": state.audio_window_s,
             "limits": {
