@@ -21,10 +21,12 @@ __all__ = [
     "BUNDLE_FORMAT",
     "DEFAULT_BUNDLE_DIR",
     "MANIFEST_NAME",
+    "PRECISIONS",
     "SCHEMA_VERSION",
     "BundleError",
     "VerifyReport",
     "bundle_id",
+    "bundle_precision",
     "graph_spec",
     "load_manifest",
     "sha256_file",
@@ -36,6 +38,8 @@ SCHEMA_VERSION = 1
 BUNDLE_FORMAT = "hearing-touch-bundle"
 MANIFEST_NAME = "manifest.json"
 ACTION_DIMS = ("dx", "dy", "dz", "droll", "dpitch", "dyaw")
+# A manifest's optional ``precision.mode``; a manifest without ``precision`` is float32.
+PRECISIONS = ("float32", "int8", "fp16")
 DEFAULT_BUNDLE_DIR = Path(__file__).resolve().parent / "data" / "default_bundle"
 
 # Graph roles -> (input names, output names). Shapes are checked against the manifest's numbers.
@@ -114,6 +118,13 @@ def graph_spec(manifest: dict[str, Any], role: str) -> dict[str, Any] | None:
     return manifest.get("graphs", {}).get(role)
 
 
+def bundle_precision(manifest: dict[str, Any]) -> str:
+    """The precision of a bundle's graphs: ``float32`` (also for manifests written before the
+    ``precision`` key existed), ``int8`` or ``fp16`` (``ht bundle quantize``)."""
+    p = manifest.get("precision")
+    return "float32" if p is None else str(p.get("mode", "float32"))
+
+
 def validate_manifest(manifest: Any) -> dict[str, Any]:
     """Check the manifest's schema and internal consistency; returns it unchanged.
 
@@ -169,6 +180,11 @@ def validate_manifest(manifest: Any) -> dict[str, Any]:
             _fail("manifest audio_normalization must be null or an object with mean and std")
         _check_vector("audio_normalization.mean", audio_norm.get("mean"), None)
         _check_vector("audio_normalization.std", audio_norm.get("std"), None, positive=True)
+    precision = manifest.get("precision")
+    if precision is not None and (
+        not isinstance(precision, dict) or precision.get("mode") not in PRECISIONS
+    ):
+        _fail(f"manifest precision must be an object whose mode is one of {list(PRECISIONS)}")
     files = manifest["files"]
     if not isinstance(files, dict) or not files:
         _fail("manifest files must be a non-empty object name -> {sha256, bytes}")

@@ -1,4 +1,4 @@
-"""``ht export``, ``ht bundle verify``, ``ht bundle build-default``, ``ht score``.
+"""``ht export``, ``ht bundle verify|quantize|build-default``, ``ht score``.
 
 Handlers import their heavy modules lazily, so ``ht --help`` never imports torch.
 """
@@ -53,7 +53,98 @@ def _cmd_export(args: argparse.Namespace) -> int:
         f"bundle {out}: variant {manifest['variant']}, H={manifest['horizon']}, "
         f"ORT vs torch max abs {check['max_abs_actions_norm']:.2e} (tol {check['tol']:g})"
     )
+    if not args.quantize:
+        return 0
+    from ht_service.export import run_split
+
+    train, val = run_split(args.run)
+    calibration = _episode_paths(args.calibration_episodes or []) or train
+    held_out = _episode_paths(args.eval_episodes or []) or val
+    q_out = (
+        Path(args.quantized_out)
+        if args.quantized_out
+        else out.with_name(f"{out.name}-{args.quantize}")
+    )
+    return _quantize(args, out, q_out, calibration, held_out)
+
+
+def _parse_schemes(text: str | None) -> dict[str, str] | None:
+    if not text:
+        return None
+    out: dict[str, str] = {}
+    for part in text.split(","):
+        role, sep, scheme = part.partition("=")
+        if not sep:
+            raise ValueError(
+                f"--schemes takes graph=scheme pairs (vision=static,...), got {part!r}"
+            )
+        out[role.strip()] = scheme.strip()
+    return out
+
+
+def _quantize(
+    args: argparse.Namespace, src: Path, out: Path, calibration: list[Path], held_out: list[Path]
+) -> int:
+    from ht_service.quantize import ACCURACY_NAME, QuantizeError, quantize_bundle, summarize_report
+
+    try:
+        path = quantize_bundle(
+            src,
+            out,
+            mode=args.quantize,
+            calibration_episodes=calibration,
+            eval_episodes=held_out,
+            schemes=_parse_schemes(args.schemes),
+            n_calibration=args.n_calibration,
+            n_eval=args.n_eval,
+            overwrite=args.force,
+        )
+    except (QuantizeError, ValueError) as exc:
+        print(f"ht: quantize: {exc}", file=sys.stderr)
+        return 1
+    report = json.loads((path / ACCURACY_NAME).read_text())
+    graphs = report["precision"]["graphs"]
+    print(f"{args.quantize} bundle {path}: graphs {graphs}; report {path / ACCURACY_NAME}")
+    print(summarize_report(report))
     return 0
+
+
+def _cmd_quantize(args: argparse.Namespace) -> int:
+    return _quantize(
+        args,
+        Path(args.bundle),
+        Path(args.out),
+        _episode_paths(args.calibration_episodes or []),
+        _episode_paths(args.eval_episodes or []),
+    )
+
+
+def _add_quantize_options(p: argparse.ArgumentParser, in_export: bool) -> None:
+    p.add_argument(
+        "--calibration-episodes",
+        nargs="*",
+        metavar="EP",
+        help="episode files or folders to calibrate int8 activation ranges on"
+        + (" (default: the run's training split)" if in_export else ""),
+    )
+    p.add_argument(
+        "--eval-episodes",
+        nargs="*",
+        metavar="EP",
+        help="held-out episodes for the accuracy report against the float bundle (default: "
+        + (
+            "the run's validation split)"
+            if in_export
+            else "the last quarter of the calibration episodes, then not used for calibration)"
+        ),
+    )
+    p.add_argument(
+        "--schemes",
+        help="int8 scheme per graph, e.g. vision=static,audio=static,fusion=dynamic (the "
+        "default); a scheme is static, dynamic or float",
+    )
+    p.add_argument("--n-calibration", type=int, default=64, help="calibration observations")
+    p.add_argument("--n-eval", type=int, default=64, help="observations in the accuracy report")
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
@@ -216,6 +307,24 @@ def register(subparsers: Any) -> None:
     s.add_argument("--json", metavar="PATH", help="write the result JSON ('-' for stdout)")
     s.add_argument("--csv", metavar="PATH", help="write the per-step CSV")
     s.add_argument("--episodes-csv", metavar="PATH", help="write the per-episode CSV")
+    p.add_argument(
+        "--quantize",
+        choices=("int8", "fp16"),
+        help="also write a reduced-precision copy (the float bundle stays as well, and stays "
+        "the one to serve unless its accuracy report says otherwise; docs/bundle.md)",
+    )
+    p.add_argument("--quantized-out", help="folder for that copy (default: OUT-int8 / OUT-fp16)")
+    _add_quantize_options(p, in_export=True)
     s.add_argument("--no-steps", action="store_true", help="leave per-step rows out of the JSON")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=_cmd_score)
+    q = bsub.add_parser(
+        "quantize",
+        help="write an int8 or fp16 copy of a float bundle, with its accuracy report",
+    )
+    q.add_argument("bundle", help="the float32 bundle")
+    q.add_argument("--out", required=True, help="bundle folder to write")
+    q.add_argument("--mode", dest="quantize", choices=("int8", "fp16"), default="int8")
+    q.add_argument("--force", action="store_true", help="replace an existing bundle folder")
+    _add_quantize_options(q, in_export=False)
+    q.set_defaults(func=_cmd_quantize)

@@ -37,7 +37,14 @@ from ht_service.bundle import (
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ExportCheck", "ExportError", "export_bundle", "export_run", "run_episodes"]
+__all__ = [
+    "ExportCheck",
+    "ExportError",
+    "export_bundle",
+    "export_run",
+    "run_episodes",
+    "run_split",
+]
 
 DEFAULT_TOL = 1e-4
 OPSET = 17
@@ -466,3 +473,22 @@ def run_episodes(run: Path, limit: int = 4) -> list[Path]:
     names = list(split.get("val") or []) + list(split.get("train") or [])
     found = [Path(folder) / n for n in names if isinstance(n, str) and (Path(folder) / n).is_file()]
     return found[:limit]
+
+
+def run_split(run: str | Path) -> tuple[list[Path], list[Path]]:
+    """The run's (training, validation) episode files that still exist, from its config.json:
+    ``ht export --quantize`` calibrates on the first and reports accuracy on the second."""
+    try:
+        cfg = json.loads((Path(run) / "config.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return [], []
+    folder = cfg.get("episodes")
+    split = cfg.get("split") or {}
+    if not isinstance(folder, str):
+        return [], []
+
+    def found(names: Any) -> list[Path]:
+        out = [Path(folder) / n for n in names or [] if isinstance(n, str)]
+        return [p for p in out if p.is_file()]
+
+    return found(split.get("train")), found(split.get("val"))

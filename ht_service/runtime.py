@@ -19,19 +19,128 @@ import numpy as np
 from ht_service.bundle import (
     BundleError,
     bundle_id,
+    bundle_precision,
     graph_spec,
     load_manifest,
     verify_bundle,
 )
 
 __all__ = [
+    "DEVICE_PROVIDERS",
     "ActResult",
     "BundlePolicy",
+    "Device",
+    "DeviceError",
     "default_threads",
     "default_workers",
+    "execution_providers",
     "frame_indices",
+    "parse_device",
     "select_frame_indices",
 ]
+
+
+# Device kind -> the ONNX Runtime execution provider that runs it (docs/serving.md, "Precision and
+# GPUs"). CUDA and TensorRT come with the `gpu` extra (onnxruntime-gpu), not with onnxruntime.
+DEVICE_PROVIDERS = {
+    "cpu": "CPUExecutionProvider",
+    "cuda": "CUDAExecutionProvider",
+    "tensorrt": "TensorrtExecutionProvider",
+}
+GPU_EXTRA_HINT = (
+    "install the gpu extra and keep only the GPU build (onnxruntime and onnxruntime-gpu install "
+    "the same module): pip install 'hearing-touch[gpu]' && pip uninstall -y onnxruntime "
+    "onnxruntime-gpu && pip install 'onnxruntime-gpu[cuda,cudnn]>=1.20'"
+)
+
+
+class DeviceError(RuntimeError):
+    """The requested device cannot be used by this ONNX Runtime (its provider is missing, or
+    ONNX Runtime fell back to another)."""
+
+
+@dataclass(frozen=True)
+class Device:
+    """Where the graphs run: ``cpu``, ``cuda:N`` or ``tensorrt:N`` (N = the GPU index)."""
+
+    kind: str = "cpu"
+    index: int = 0
+
+    @property
+    def gpu(self) -> bool:
+        return self.kind != "cpu"
+
+    @property
+    def provider(self) -> str:
+        return DEVICE_PROVIDERS[self.kind]
+
+    def __str__(self) -> str:
+        return "cpu" if self.kind == "cpu" else f"{self.kind}:{self.index}"
+
+
+def parse_device(text: str | Device | None) -> Device:
+    """``cpu`` | ``cuda`` | ``cuda:N`` | ``tensorrt`` | ``tensorrt:N`` (case-insensitive; None
+    is cpu) -> :class:`Device`. Raises ValueError naming the accepted forms."""
+    if isinstance(text, Device):
+        return text
+    raw = "cpu" if text is None else str(text).strip().lower()
+    kind, sep, idx = raw.partition(":")
+    if kind not in DEVICE_PROVIDERS or (kind == "cpu" and sep):
+        raise ValueError(f"device must be cpu, cuda, cuda:N, tensorrt or tensorrt:N, got {text!r}")
+    if not sep:
+        return Device(kind, 0)
+    if not idx.isdigit() or len(idx) > 3:
+        raise ValueError(f"device index must be a GPU number (cuda:0, cuda:1, ...), got {text!r}")
+    return Device(kind, int(idx))
+
+
+def execution_providers(
+    device: str | Device,
+    available: Sequence[str] | None = None,
+    *,
+    fp16: bool = False,
+    trt_cache_dir: str | Path | None = None,
+) -> list[tuple[str, dict[str, Any]]]:
+    """The ONNX Runtime providers (name, options) for ``device``, best first, CPU last (ONNX
+    Runtime places the nodes a GPU provider cannot run on the next one in the list).
+
+    ``available`` defaults to ``onnxruntime.get_available_providers()``. Raises
+    :class:`DeviceError` naming the missing provider and how to get it.
+    """
+    dev = parse_device(device)
+    if available is None:
+        import onnxruntime as ort
+
+        available = ort.get_available_providers()
+    avail = list(available)
+    if dev.kind == "cpu":
+        return [("CPUExecutionProvider", {})]
+    need = [dev.provider] + (["CUDAExecutionProvider"] if dev.kind == "tensorrt" else [])
+    missing = [p for p in need if p not in avail]
+    if missing:
+        raise DeviceError(
+            f"device {dev} needs ONNX Runtime's {missing[0]}, which this onnxruntime does not "
+            f"have (available: {', '.join(avail) or 'none'}); {GPU_EXTRA_HINT}"
+        )
+    import onnxruntime as ort
+
+    if dev.provider in ort.get_available_providers() and hasattr(ort, "preload_dlls"):
+        # onnxruntime-gpu >= 1.21 loads CUDA / cuDNN from NVIDIA's pip packages (or torch's);
+        # if they are missing, the session check in _session names the problem
+        ort.preload_dlls()
+    cuda = ("CUDAExecutionProvider", {"device_id": dev.index})
+    if dev.kind == "cuda":
+        return [cuda, ("CPUExecutionProvider", {})]
+    import tempfile
+
+    cache = Path(trt_cache_dir) if trt_cache_dir else Path(tempfile.gettempdir()) / "ht-trt"
+    trt = {
+        "device_id": dev.index,
+        "trt_fp16_enable": bool(fp16),
+        "trt_engine_cache_enable": True,
+        "trt_engine_cache_path": str(cache),
+    }
+    return [("TensorrtExecutionProvider", trt), cuda, ("CPUExecutionProvider", {})]
 
 
 def default_threads() -> int:
@@ -96,7 +205,9 @@ class ActResult:
     audio_real_fraction: float = 1.0
 
 
-def _session(path: Path, threads: int) -> Any:
+def _session(
+    path: Path, threads: int, providers: Sequence[tuple[str, dict[str, Any]]] | None = None
+) -> Any:
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
@@ -109,7 +220,27 @@ def _session(path: Path, threads: int) -> Any:
     # other inference workers and the event loop need (measured: 2 spinning threads made the
     # vision encoder slower than 1 thread on a 2-core machine)
     opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+    chosen = list(providers) if providers else [("CPUExecutionProvider", {})]
+    sess = ort.InferenceSession(str(path), sess_options=opts, providers=chosen)
+    want = chosen[0][0]
+    if sess.get_providers()[0] != want:
+        # ONNX Runtime falls back to the CPU when a GPU provider fails to load (missing CUDA
+        # or cuDNN libraries) and only logs it: a server must not silently serve on the CPU
+        raise DeviceError(
+            f"ONNX Runtime could not start {want} for {path.name} and fell back to "
+            f"{sess.get_providers()[0]} (are the CUDA 12 / cuDNN 9 libraries onnxruntime-gpu "
+            'needs installed? `python -c "import onnxruntime as o; o.preload_dlls()"` '
+            "reports them)"
+        )
+    return sess
+
+
+def _trt_cache(bid: str) -> Path:
+    """TensorRT engine cache of one bundle (engines are built on first use, minutes for a
+    ResNet-18, and reused from here by later processes)."""
+    import tempfile
+
+    return Path(tempfile.gettempdir()) / "ht-trt" / bid[:16]
 
 
 class BundlePolicy:
@@ -118,10 +249,21 @@ class BundlePolicy:
     ``threads`` is ONNX Runtime's intra-op thread count per graph (default
     :func:`default_threads`). Sessions are safe to call from several threads at once.
     ``verify`` re-checks the file hashes before loading (cheap next to loading).
+    ``device`` (:func:`parse_device`: ``cpu``, ``cuda[:N]``, ``tensorrt[:N]``) picks the
+    execution provider; a provider this onnxruntime lacks raises :class:`DeviceError`.
+    ``io_binding`` (default: on for a GPU) feeds the graphs through ONNX Runtime's
+    ``IOBinding``: each input is copied to the GPU once, straight from the numpy array, and each
+    output is written straight into host memory.
     """
 
     def __init__(
-        self, bundle_dir: str | Path, *, threads: int | None = None, verify: bool = True
+        self,
+        bundle_dir: str | Path,
+        *,
+        threads: int | None = None,
+        verify: bool = True,
+        device: str | Device | None = None,
+        io_binding: bool | None = None,
     ) -> None:
         self.bundle_dir = Path(bundle_dir)
         if verify:
@@ -148,12 +290,22 @@ class BundlePolicy:
         an = m["action_normalization"]
         self.action_mean = np.asarray(an["mean"], dtype=np.float32)
         self.action_std = np.asarray(an["std"], dtype=np.float32)
+        self.precision: str = bundle_precision(m)
+        self.device: Device = parse_device(device)
+        self.io_binding: bool = self.device.gpu if io_binding is None else bool(io_binding)
+        providers = execution_providers(
+            self.device,
+            fp16=self.precision == "fp16",
+            trt_cache_dir=None if not self.device.gpu else _trt_cache(self.bundle_id),
+        )
         self._graphs: dict[str, Any] = {}
+        self._outputs: dict[str, str] = {}
         for role in ("vision", "audio", "fusion"):
             g = graph_spec(m, role)
             if g is None or (role == "audio" and not self.uses_audio):
                 continue
-            sess = _session(self.bundle_dir / g["file"], self.threads)
+            sess = _session(self.bundle_dir / g["file"], self.threads, providers)
+            self._outputs[role] = sess.get_outputs()[0].name
             names = [i.name for i in sess.get_inputs()]
             want = [i["name"] for i in g["inputs"]]
             if names != want:
@@ -189,6 +341,29 @@ class BundlePolicy:
             return None
         return float(self.frontend_config.span_seconds())
 
+    @property
+    def providers(self) -> list[str]:
+        """The execution providers the graphs run on, as ONNX Runtime reports them."""
+        return list(self._graphs["vision"].get_providers())
+
+    def _run(self, role: str, feeds: dict[str, np.ndarray]) -> np.ndarray:
+        """One graph call: ``session.run``, or through an ``IOBinding`` (see the class doc)."""
+        sess = self._graphs[role]
+        if not self.io_binding:
+            return sess.run(None, feeds)[0]
+        import onnxruntime as ort
+
+        binding = sess.io_binding()
+        for name, arr in feeds.items():
+            if self.device.gpu:
+                value = ort.OrtValue.ortvalue_from_numpy(arr, "cuda", self.device.index)
+                binding.bind_ortvalue_input(name, value)
+            else:
+                binding.bind_cpu_input(name, arr)
+        binding.bind_output(self._outputs[role], "cpu")
+        sess.run_with_iobinding(binding)
+        return binding.copy_outputs_to_cpu()[0]
+
     # -- the three graphs -------------------------------------------------------------------
 
     def embed_frames(self, images: np.ndarray) -> np.ndarray:
@@ -199,7 +374,7 @@ class BundlePolicy:
             raise ValueError(f"images must be (N, 3, {crop}, {crop}), got {x.shape}")
         if x.shape[0] == 0:
             return np.zeros((0, self.vision_dim), np.float32)
-        return self._graphs["vision"].run(None, {"images": x})[0]
+        return self._run("vision", {"images": x})
 
     def embed_audio(self, spec: np.ndarray) -> np.ndarray:
         """Spectrograms float32 (N, 1, T, F) -> embeddings (N, E)."""
@@ -210,7 +385,7 @@ class BundlePolicy:
             x = x[None]
         if x.ndim != 4 or x.shape[1] != 1:
             raise ValueError(f"spec must be (N, 1, T, F), got {x.shape}")
-        return self._graphs["audio"].run(None, {"spec": x})[0]
+        return self._run("audio", {"spec": x})
 
     def head_normalized(self, frame_emb: np.ndarray, audio_emb: np.ndarray | None) -> np.ndarray:
         """Fusion head: (B, 4, E), (B, E) -> normalised actions (B, H, 6)."""
@@ -226,7 +401,7 @@ class BundlePolicy:
             if ae.shape != (fe.shape[0], self.audio_dim):
                 raise ValueError(f"audio_emb must be ({fe.shape[0]}, {self.audio_dim})")
             feeds["audio_emb"] = ae
-        return self._graphs["fusion"].run(None, feeds)[0]
+        return self._run("fusion", feeds)
 
     def denormalize(self, actions_norm: np.ndarray) -> np.ndarray:
         """Normalised actions -> robot units (x * std + mean per dimension)."""

@@ -72,6 +72,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     est.add_argument("--json", action="store_true")
     est.set_defaults(func=_cmd_estimate)
 
+    pr = sub.add_parser(
+        "precision",
+        help="closed-loop success of a float32 bundle and its int8/fp16 copy, same seeds",
+    )
+    pr.add_argument("--bundle", required=True, help="the float32 bundle")
+    pr.add_argument("--quantized", required=True, help="its copy from `ht bundle quantize`")
+    pr.add_argument("--out", required=True, help="folder for precision.jsonl / precision.json")
+    pr.add_argument("--task", choices=("spatula", "spoon"), default="spatula")
+    pr.add_argument("--setting", choices=("train", "test"), default="train")
+    pr.add_argument("--rollouts", type=int, default=10, help="rollouts per bundle")
+    pr.add_argument("--first-seed", type=int, default=10_000)
+    pr.add_argument("--h", type=int, default=2, help="actions executed per chunk")
+    pr.add_argument("--duration", type=float, help="seconds per rollout (default: the task's)")
+    pr.add_argument("--render", default="96x128", help="camera HxW (match the demonstrations)")
+    pr.set_defaults(func=_cmd_precision)
+
 
 def _publish(out: Path, target: str) -> Path | None:
     from ht_service.evidence.report import write_report
@@ -162,4 +178,29 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     for k, v in est["stages_s"].items():
         print(f"  {k:>8}: {v / 60:6.1f} min")
     print(f"  {'total':>8}: {est['total_min']:6.1f} min  ({json.dumps(est['counts'])})")
+    return 0
+
+
+def _cmd_precision(args: argparse.Namespace) -> int:
+    from ht_service.evidence.precision import compare_precision
+
+    try:
+        hh, ww = (int(v) for v in args.render.lower().split("x"))
+        summary = compare_precision(
+            args.bundle, args.quantized, args.out, task=args.task, rollouts=args.rollouts,
+            first_seed=args.first_seed, setting=args.setting, h=args.h,
+            duration_s=args.duration, render=(hh, ww),
+            log=lambda m: print(m, file=sys.stderr),
+        )  # fmt: skip
+    except ValueError as exc:
+        print(f"ht evidence precision: {exc}", file=sys.stderr)
+        return 2
+    for label, r in summary["rates"].items():
+        lo, hi = r["ci95"]
+        print(
+            f"{label:>8}: {r['successes']}/{r['rollouts']} successes "
+            f"({r['success_rate']:.0%}, 95% CI {lo:.0%}-{hi:.0%}), "
+            f"mean reward {r['mean_reward']:.3f}"
+        )
+    print(f"paired over the same seeds: {json.dumps(summary['paired'])}")
     return 0

@@ -38,7 +38,9 @@ def _default_policy_factory(bundle_dir: Path, settings: Settings) -> Any:
     from ht_service.runtime import BundlePolicy
 
     # None: BundlePolicy's default, runtime.default_threads() (ServiceState resolves the same)
-    return BundlePolicy(bundle_dir, threads=settings.ort_threads, verify=False)
+    return BundlePolicy(
+        bundle_dir, threads=settings.ort_threads, verify=False, device=settings.device
+    )
 
 
 def _is_loopback_addr(addr: Any) -> bool:

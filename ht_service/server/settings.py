@@ -79,6 +79,7 @@ class Settings:
     debug_infer_delay_s: float = 0.0  # HT_DEBUG_INFER_DELAY_S: testing only, slows inference
     verify_bundle: bool = True  # HT_VERIFY_BUNDLE: re-check hashes at load
     keep_warm: str = "sessions"  # HT_KEEP_WARM: off | sessions | always (server/warm.py)
+    device: str = "cpu"  # HT_DEVICE: cpu | cuda[:N] | tensorrt[:N] (runtime.parse_device)
     extra: Mapping[str, str] = field(default_factory=dict)
 
     @classmethod
@@ -137,6 +138,13 @@ class Settings:
             kw["admission"] = _bool("HT_ADMISSION", e["HT_ADMISSION"])
         if e.get("HT_CAPACITY"):
             kw["capacity"] = _float("HT_CAPACITY", e["HT_CAPACITY"], 0.01, 1e6)
+        if e.get("HT_DEVICE"):
+            from ht_service.runtime import parse_device
+
+            try:
+                kw["device"] = str(parse_device(e["HT_DEVICE"]))
+            except ValueError as exc:
+                raise ValueError(f"HT_DEVICE: {exc}") from None
         if "HT_VERIFY_BUNDLE" in e:
             kw["verify_bundle"] = _bool("HT_VERIFY_BUNDLE", e["HT_VERIFY_BUNDLE"])
         if e.get("HT_KEEP_WARM"):
