@@ -79,6 +79,36 @@ class Metrics:
             "Frame embeddings an observation found already cached",
             registry=r,
         )
+        self.frames_skipped_total = Counter(
+            "ht_frames_skipped_total",
+            "Frames that left a session's buffer never encoded: no chunk selected them",
+            registry=r,
+        )
+        self.encoder_calls_total = Counter(
+            "ht_encoder_calls_total",
+            "Encoder runs (ONNX Runtime calls), by encoder (vision, audio)",
+            ["encoder"],
+            registry=r,
+        )
+        self.encoder_rows_total = Counter(
+            "ht_encoder_rows_total",
+            "Rows through the encoders (frames, audio windows), by encoder",
+            ["encoder"],
+            registry=r,
+        )
+        self.encoder_batched_calls_total = Counter(
+            "ht_encoder_batched_calls_total",
+            "Encoder runs that held rows of more than one session (cross-session batching)",
+            ["encoder"],
+            registry=r,
+        )
+        self.batch_size = Histogram(
+            "ht_batch_size",
+            "Items (sessions' chunks or frame encodes) per batched pool job, by kind",
+            ["kind"],
+            buckets=(1, 2, 3, 4, 6, 8, 12, 16, 32, 64),
+            registry=r,
+        )
         self.queue_depth = Gauge(
             "ht_queue_depth", "Inference jobs submitted and not yet finished", registry=r
         )

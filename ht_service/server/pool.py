@@ -4,6 +4,13 @@ ONNX Runtime releases the GIL while it runs, so a worker thread busy with a slow
 not stall health checks or other sessions' message handling. The queue is bounded: past
 ``max_queue`` waiting jobs new work is refused (HTTP 429 / WS ``busy``) instead of piling up
 latency that no robot can use.
+
+Batched jobs (:meth:`InferencePool.run_batched`): callers of the same :class:`BatchSpec` (one
+chunk, or one frame encode, per session) queue *items*; one job takes every item waiting (at
+most ``max_items``) and runs them as one call, so several sessions share an encoder pass. A batch
+waits for more items (at most ``wait_s``) only while the pool has nothing else to do and more
+callers could contribute than it holds, so batching never idles a worker that has work, and a
+lone session never waits (ht_service/server/batching.py builds the specs).
 """
 
 from __future__ import annotations
@@ -23,7 +30,7 @@ from ht_service.server.metrics import Metrics
 
 T = TypeVar("T")
 
-__all__ = ["InferencePool", "PoolBusy", "PoolResult"]
+__all__ = ["BatchSpec", "InferencePool", "PoolBusy", "PoolResult"]
 
 
 class PoolBusy(RuntimeError):
@@ -35,6 +42,33 @@ class PoolResult:
     value: Any
     queue_s: float
     compute_s: float
+    batch: int = 1  # items in the batch this job ran in (1 for an unbatched job)
+
+
+@dataclass(eq=False)
+class BatchSpec:
+    """How items of one kind are batched: ``fn(items)`` returns one value per item, in order
+    (an exception instance fails only its own item; raising fails them all)."""
+
+    name: str  # the queue and the metrics label: "chunk" or "frames"
+    fn: Callable[[list[Any]], list[Any]]
+    max_items: int = 8
+    wait_s: float = 0.0
+    contributors: Callable[[], int] = lambda: 1  # how many callers could add an item now
+
+
+@dataclass(eq=False)
+class _Item:
+    value: Any
+    fut: asyncio.Future[Any]
+    loop: asyncio.AbstractEventLoop
+    submitted: float
+
+
+@dataclass(eq=False)
+class _BatchQueue:
+    items: collections.deque[_Item]
+    scheduled: bool = False
 
 
 class InferencePool:
@@ -56,6 +90,8 @@ class InferencePool:
         self._bg_running = 0
         self._bg_limit = max(1, self.workers - 1)
         self._seq = itertools.count()
+        self._batches: dict[str, _BatchQueue] = {}
+        self._idle = 0  # workers waiting for a job
         self._closed = False
         self._in_flight = 0
         self._threads = [
@@ -82,7 +118,9 @@ class InferencePool:
             with self._cv:
                 picked = self._next_job()
                 while picked is None and not self._closed:
+                    self._idle += 1
                     self._cv.wait()
+                    self._idle -= 1
                     picked = self._next_job()
                 if picked is None:
                     return
@@ -105,16 +143,7 @@ class InferencePool:
         loop = asyncio.get_running_loop()
         fut: asyncio.Future[Any] = loop.create_future()
         with self._cv:
-            if self._closed:
-                raise PoolBusy("the inference pool is shut down")
-            if self._in_flight >= self.workers + self.max_queue:
-                self.metrics.errors_total.labels(kind="busy").inc()
-                raise PoolBusy(
-                    f"inference queue is full ({self._in_flight} jobs in flight, "
-                    f"limit {self.workers + self.max_queue})"
-                )
-            self._in_flight += 1
-            self.metrics.queue_depth.set(self._in_flight)
+            self._admit()
         submitted = time.perf_counter()
         times = [0.0, 0.0]
 
@@ -147,19 +176,123 @@ class InferencePool:
                     loop.call_soon_threadsafe(settle, value, error)
 
         with self._cv:
-            if priority <= 0:
-                heapq.heappush(self._heap, (int(priority), next(self._seq), job))
-            else:
-                self._background.append(job)
-            self._cv.notify_all()
+            self._enqueue(priority, job)
         value = await fut
         self.metrics.queue_seconds.labels(kind=kind).observe(times[0])
         self.metrics.compute_seconds.labels(kind=kind).observe(times[1])
         return PoolResult(value=value, queue_s=times[0], compute_s=times[1])
+
+    def _enqueue(self, priority: int, job: Callable[[], None]) -> None:
+        """Queue ``job`` (the caller holds ``self._cv``)."""
+        if priority <= 0:
+            heapq.heappush(self._heap, (int(priority), next(self._seq), job))
+        else:
+            self._background.append(job)
+        self._cv.notify_all()
+
+    def _admit(self) -> None:
+        """Count one more job in flight, or raise :class:`PoolBusy` (the caller holds the lock)."""
+        if self._closed:
+            raise PoolBusy("the inference pool is shut down")
+        if self._in_flight >= self.workers + self.max_queue:
+            self.metrics.errors_total.labels(kind="busy").inc()
+            raise PoolBusy(
+                f"inference queue is full ({self._in_flight} jobs in flight, "
+                f"limit {self.workers + self.max_queue})"
+            )
+        self._in_flight += 1
+        self.metrics.queue_depth.set(self._in_flight)
+
+    async def run_batched(
+        self, kind: str, spec: BatchSpec, item: Any, *, priority: int = 0
+    ) -> PoolResult:
+        """Queue ``item`` for ``spec``'s next batch; returns the item's value (queue time: to
+        the batch's start; compute time: the whole batch's). Same queue bound as :meth:`run`."""
+        loop = asyncio.get_running_loop()
+        entry = _Item(item, loop.create_future(), loop, time.perf_counter())
+        with self._cv:
+            self._admit()
+            q = self._batches.get(spec.name)
+            if q is None:
+                q = self._batches[spec.name] = _BatchQueue(collections.deque())
+            q.items.append(entry)
+            if not q.scheduled:
+                q.scheduled = True
+                self._enqueue(priority, lambda: self._run_batch(spec, q, priority))
+            else:
+                self._cv.notify_all()  # a batch waiting for items sees this one
+        value, queue_s, compute_s, size = await entry.fut
+        self.metrics.queue_seconds.labels(kind=kind).observe(queue_s)
+        self.metrics.compute_seconds.labels(kind=kind).observe(compute_s)
+        return PoolResult(value=value, queue_s=queue_s, compute_s=compute_s, batch=size)
+
+    def _run_batch(self, spec: BatchSpec, q: _BatchQueue, priority: int) -> None:
+        """A worker takes a batch of ``q``'s items (waiting a little for more, see the module
+        docstring) and runs ``spec.fn`` once for them all. With idle workers beside it, the
+        items are shared out instead (a batch is for a busy pool, not for idling workers)."""
+        with self._cv:
+            deadline = time.perf_counter() + spec.wait_s
+            while (
+                spec.wait_s > 0
+                and self._idle == 0
+                and len(q.items) < spec.max_items
+                and len(q.items) < spec.contributors()
+                and not self._heap
+                and not self._background
+                and not self._closed
+            ):
+                left = deadline - time.perf_counter()
+                if left <= 0:
+                    break
+                self._cv.wait(left)
+            helpers = self._idle  # idle workers that could take the rest at once
+            if priority > 0:  # background: only as many as the background limit lets in
+                helpers = min(helpers, max(0, self._bg_limit - self._bg_running))
+            share = -(-len(q.items) // (1 + helpers))  # ceil: this worker's part
+            taken = [q.items.popleft() for _ in range(min(spec.max_items, share))]
+            if q.items:  # the rest go in the next batch
+                self._enqueue(priority, lambda: self._run_batch(spec, q, priority))
+            else:
+                q.scheduled = False
+        live = [e for e in taken if not e.fut.cancelled()]  # a requester gone: skip its work
+        start = time.perf_counter()
+        values: list[Any] = []
+        error: BaseException | None = None
+        try:
+            if live:
+                if self.debug_delay_s > 0:
+                    time.sleep(self.debug_delay_s)
+                values = list(spec.fn([e.value for e in live]))
+                if len(values) != len(live):
+                    raise RuntimeError(f"batch {spec.name}: {len(values)} results for {len(live)}")
+        except BaseException as exc:
+            error = exc
+        compute_s = time.perf_counter() - start
+        with self._cv:
+            self._in_flight -= len(taken)
+            self.metrics.queue_depth.set(self._in_flight)
+        if live:
+            self.metrics.batch_size.labels(kind=spec.name).observe(len(live))
+        for i, e in enumerate(live):
+            v = values[i] if error is None else error
+            exc = v if isinstance(v, BaseException) else None
+            out = None if exc is not None else (v, start - e.submitted, compute_s, len(live))
+            with contextlib.suppress(RuntimeError):  # loop closed at shutdown
+                e.loop.call_soon_threadsafe(_settle, e.fut, out, exc)
 
     def shutdown(self) -> None:
         with self._cv:
             self._closed = True
             self._heap.clear()
             self._background.clear()
+            self._batches.clear()
             self._cv.notify_all()
+
+
+def _settle(fut: asyncio.Future[Any], value: Any, exc: BaseException | None) -> None:
+    if fut.cancelled():
+        return
+    if exc is not None:
+        fut.set_exception(exc)
+    else:
+        fut.set_result(value)

@@ -4,10 +4,17 @@ Thread model: messages are applied on the event loop (cheap: validation, appendi
 work (JPEG decode, vision encoder, spectrogram window, audio encoder, fusion head) runs in the
 inference pool. ``self._lock`` guards the frontend and the frame list between the two; each frame
 is decoded and encoded exactly once, by whichever job claims it first.
+
+Frames no future chunk can select are not encoded at all (``frame_skip``): the session predicts
+the observation times of its coming chunks (tick mode: the tick clock; request mode: a steady
+request cadence) and background encoding takes only the frames those observations select under
+training's rule (:func:`ht_service.runtime.frame_indices`). A wrong prediction costs latency,
+never correctness: a chunk encodes whatever it selects that is not cached yet.
 """
 
 from __future__ import annotations
 
+import collections
 import itertools
 import threading
 import time
@@ -20,12 +27,19 @@ from ht_service.imaging import ImageLimits
 from ht_service.runtime import BundlePolicy, frame_indices
 from ht_service.server.inputs import InputError, check_image, decode_image
 
-__all__ = ["FrameEntry", "Hello", "StreamSession", "TickResult"]
+__all__ = ["ChunkPlan", "FrameEntry", "Hello", "StreamSession", "TickResult"]
 
 _session_ids = itertools.count(1)
 #: A capture time that moves further than this past the next tick (or back) re-anchors the tick
 #: clock instead of counting millions of ticks as due (see StreamSession.due_tick).
 MAX_TICK_JUMP_S = 2.0
+#: Request mode: the last this many ``act`` times set the predicted cadence (frame skipping).
+REQUEST_HISTORY = 4
+#: Request mode: intervals that differ from their mean by more than this share of a camera
+#: frame period are not a cadence; every frame is then encoded.
+REQUEST_JITTER_FRAMES = 0.25
+#: Frame skipping: the last this many chunks give the frame lags a coming chunk may see.
+LAG_HISTORY = 8
 
 
 @dataclass
@@ -69,6 +83,28 @@ class TickResult:
     audio_gap_fraction: float = 0.0
 
 
+@dataclass(eq=False)
+class ChunkPlan:
+    """One chunk between its phases: what :meth:`StreamSession.plan_chunk` selected (frames,
+    audio window) and what the encoders and the head then fill in. The phases are separate so
+    chunks of several sessions can share encoder and head calls (ht_service.server.batching)."""
+
+    session: StreamSession
+    observation_time: float
+    chosen: list[FrameEntry]  # one per frame offset, oldest first
+    unique: list[FrameEntry]
+    spec: np.ndarray | None  # (1, T, F) spectrogram window, None for a vision-only bundle
+    end_sample: int | None
+    wanted: int | None
+    audio_end_time: float | None
+    real_fraction: float
+    gap_fraction: float
+    select_ms: float
+    frontend_ms: float
+    mine: list[FrameEntry] = field(default_factory=list)  # frames this chunk encodes itself
+    audio_emb: np.ndarray | None = None  # (1, E)
+
+
 class StreamSession:
     """One WebSocket session's model-side state (see docs/protocol.md §5)."""
 
@@ -78,6 +114,9 @@ class StreamSession:
         hello: Hello,
         max_pixels: int | ImageLimits,  # a pixel limit, or the full frame limits
         audio_history_s: float = 0.5,
+        *,
+        frame_skip: bool = True,
+        metrics: Any = None,  # ht_service.server.metrics.Metrics, for the encoder counters
     ) -> None:
         self.id = f"s{next(_session_ids)}-{int(time.time() * 1000) % 100000:05d}"
         self.policy = policy
@@ -110,8 +149,23 @@ class StreamSession:
         self.audio_blocks = 0
         self.audio_end_time: float | None = None  # capture time just past the newest sample
         self.last_frame_time: float | None = None
+        self.metrics = metrics
+        self.frame_skip = bool(frame_skip)
+        self._requests: collections.deque[float] = collections.deque(maxlen=REQUEST_HISTORY)
+        # [observation time, frames at or before it that arrived after the chunk was planned,
+        # final]: see _lags
+        self._lag_records: collections.deque[list] = collections.deque(maxlen=LAG_HISTORY)
+        # counters (stats()); frames_encoded counts vision-encoder rows of this session's frames
+        self.frames_received = 0
         self.frames_encoded = 0
+        self.frames_encoded_in_chunks = 0  # encoded by a chunk itself, not ahead of it
+        self.frames_skipped = 0  # left the buffer never encoded: no chunk selected them
         self.frames_cached = 0
+        self.chunks = 0
+        self.vision_calls = 0  # encoder runs that held this session's rows
+        self.vision_shared_calls = 0  # ... together with other sessions' rows
+        self.audio_calls = 0
+        self.audio_shared_calls = 0
         # tick mode
         self.tick_t0: float | None = None
         self.next_tick = 0
@@ -155,21 +209,151 @@ class StreamSession:
         entry = FrameEntry(seq=next(self._seq), t=capture_time, raw=raw)
         with self._lock:
             self.frames.append(entry)
+            self.frames_received += 1
+            self._note_frame_for_lags(capture_time)
             if self._first_frame is None:
                 self._first_frame = entry
             cutoff = capture_time - self.retention_s
             keep = [f for f in self.frames if f.t >= cutoff or f is self._first_frame]
+            dropped = sum(1 for f in self.frames if not f.claimed) - sum(
+                1 for f in keep if not f.claimed
+            )
             self.frames = keep
+        self._count_skipped(dropped)
         self.last_frame_time = capture_time
         return entry
+
+    def _count_skipped(self, n: int) -> None:
+        if n > 0:
+            self.frames_skipped += n
+            if self.metrics is not None:
+                self.metrics.frames_skipped_total.inc(n)
+
+    def close(self) -> dict[str, Any]:
+        """The session ends: frames still unencoded count as skipped; returns :meth:`stats`."""
+        with self._lock:
+            left = sum(1 for f in self.frames if not f.claimed)
+            for f in self.frames:
+                f.claimed = True  # nothing encodes them any more
+                f.raw = None
+        self._count_skipped(left)
+        return self.stats()
+
+    def stats(self) -> dict[str, Any]:
+        """The session's frame and encoder counters (logged when it closes)."""
+        received = self.frames_received
+        return {
+            "frames_received": received,
+            "frames_encoded": self.frames_encoded,
+            "frames_encoded_in_chunks": self.frames_encoded_in_chunks,
+            "frames_skipped": self.frames_skipped,
+            "frames_cached": self.frames_cached,
+            "encoder_passes_saved_fraction": (self.frames_skipped / received) if received else 0.0,
+            "chunks": self.chunks,
+            "vision_calls": self.vision_calls,
+            "vision_shared_calls": self.vision_shared_calls,
+            "audio_calls": self.audio_calls,
+            "audio_shared_calls": self.audio_shared_calls,
+        }
+
+    def note_request(self, observation_time: float) -> None:
+        """An ``act`` asked for this observation time (request mode's cadence, frame skipping)."""
+        if self._requests and observation_time <= self._requests[-1]:
+            self._requests.clear()  # not moving forward: no cadence to follow
+        self._requests.append(float(observation_time))
+
+    # -- which frames a coming chunk can select ---------------------------------------------
+
+    def _future_times(self, newest_t: float) -> np.ndarray | None:
+        """The observation times of the chunks still to come, or None when they cannot be
+        predicted (then every frame is needed). Tick mode: the tick clock's times from the
+        newest tick given out (it may still be waiting) on. Request mode: a steady cadence of
+        the last :data:`REQUEST_HISTORY` acts continued, each time widened by the cadence's
+        jitter (a frame either side of a boundary counts)."""
+        span = max(abs(o) for o in self.policy.frame_offsets) / self.policy.camera_rate_hz
+        if self.hello.mode == "tick":
+            if self.tick_t0 is None:
+                return None
+            period = self.hello.h / self.policy.control_rate_hz
+            base = self.tick_t0 + max(0, self.next_tick - 1) * period
+            tol = 0.0
+        else:
+            if len(self._requests) < 3:
+                return None
+            gaps = np.diff(np.asarray(self._requests, dtype=np.float64))
+            period = float(gaps.mean())
+            spread = float(np.max(np.abs(gaps - period)))
+            if period <= 0 or spread > REQUEST_JITTER_FRAMES / self.hello.camera_rate_hz:
+                return None
+            base = self._requests[-1]
+            tol = spread + 1e-3
+        # a chunk later than this selects no frame held now (its frames are all newer)
+        last = newest_t + span + 2 * period
+        n = int(np.clip(np.floor((last - base) / period) + 1, 0, 4096))
+        times = base + period * np.arange(n, dtype=np.float64)
+        if tol > 0:
+            times = np.concatenate([times - tol, times, times + tol])
+        return times
+
+    def _lags(self) -> list[int]:
+        """How many frames captured at or before a chunk's observation time had not arrived
+        when it was planned, over the last few chunks whose count is final (a frame after
+        their time has arrived): a client that sends a frame after the audio block it falls in
+        makes a tick see the frame before. Empty until one chunk's count is final."""
+        return sorted({int(m) for _, m, final in self._lag_records if final})
+
+    def _note_frame_for_lags(self, t: float) -> None:
+        for rec in self._lag_records:
+            if not rec[2]:
+                if t <= rec[0] + 1e-9:
+                    rec[1] += 1
+                else:
+                    rec[2] = True
+
+    def _needed(self, frames: list[FrameEntry]) -> set[int] | None:
+        """ids of the frames a coming chunk can select (None: all of them). Frames still to
+        arrive are assumed at the camera's nominal rate after the newest one; each predicted
+        chunk's current frame is the newest at or before its time, moved back by each lag the
+        recent chunks showed (:meth:`_lags`), and its offsets select as in training."""
+        if not self.frame_skip or not frames:
+            return None
+        lags = self._lags()
+        newest = frames[-1].t
+        times = self._future_times(newest) if lags else None
+        if times is None:
+            return None
+        if times.size == 0:
+            return set()
+        rate = self.hello.camera_rate_hz
+        ahead = max(0.0, float(times.max()) - newest)
+        n_future = int(min(4096, np.ceil(ahead * rate) + 1))
+        ft = np.concatenate(
+            [
+                np.asarray([f.t for f in frames], dtype=np.float64),
+                newest + np.arange(1, n_future + 1, dtype=np.float64) / rate,
+            ]
+        )
+        full = np.clip(np.searchsorted(ft, times + 1e-9, side="right") - 1, 0, ft.size - 1)
+        cur = np.unique(np.concatenate([np.clip(full - m, 0, None) for m in lags]))
+        # training's rule (runtime.frame_indices) for these current frames
+        offsets = np.asarray(self.policy.frame_offsets, dtype=np.float64)
+        targets = ft[cur][:, None] + offsets[None, :] / self.policy.camera_rate_hz
+        hi = np.clip(np.searchsorted(ft, targets), 0, ft.size - 1)
+        lo = np.clip(hi - 1, 0, ft.size - 1)
+        nearest = np.where(np.abs(ft[lo] - targets) <= np.abs(ft[hi] - targets), lo, hi)
+        sel = np.unique(np.minimum(nearest, cur[:, None]))
+        return {id(frames[i]) for i in sel[sel < len(frames)]}
 
     def _check_header(self, raw: Any) -> None:
         """Cheap check on the loop: a known image type of acceptable size (decode comes later)."""
         check_image(raw, self.max_pixels, "jpeg")
 
     def has_unencoded(self) -> bool:
+        """Is there a frame a coming chunk can select that nobody has encoded or claimed?"""
         with self._lock:
-            return any(not f.claimed for f in self.frames)
+            frames = list(self.frames)
+            needed = self._needed(frames)
+            return any(not f.claimed and (needed is None or id(f) in needed) for f in frames)
 
     def ready_for(self) -> str | None:
         """Why an observation cannot be computed yet (an error code), or None."""
@@ -246,10 +430,9 @@ class StreamSession:
                 f.claimed = True
         return mine
 
-    def _encode(self, entries: list[FrameEntry]) -> None:
-        """Decode, preprocess and encode claimed frames as one batch."""
-        if not entries:
-            return
+    def prepare_images(self, entries: list[FrameEntry]) -> tuple[list[FrameEntry], list[Any]]:
+        """Decode and preprocess claimed frames: ``(the frames that decoded, their images)``.
+        A frame that does not decode gets its error and is done (its chunk refuses it)."""
         ok: list[FrameEntry] = []
         images = []
         for f in entries:
@@ -261,49 +444,46 @@ class StreamSession:
                 f.error = str(exc)
                 f.raw = None
                 f.done.set()
-        if ok:
-            try:
-                embs = self.policy.embed_frames(np.stack(images))
-            except Exception as exc:
-                for f in ok:
-                    f.error = f"vision encoder failed: {exc}"
-                    f.raw = None
-                    f.done.set()
-                raise
-            for f, e in zip(ok, embs, strict=True):
-                f.emb = e
-                f.raw = None
-                f.done.set()
-        self.frames_encoded += len(ok)
+        return ok, images
+
+    def take_pending(self, limit: int | None = None) -> list[FrameEntry]:
+        """Claim the newest frames not claimed yet that a coming chunk can select (at most
+        ``limit``): the newest is what the next chunk needs first."""
+        with self._lock:
+            frames = list(self.frames)
+            needed = self._needed(frames)
+            todo = [
+                f for f in reversed(frames) if not f.claimed and (needed is None or id(f) in needed)
+            ]
+            mine = todo[:limit] if limit else todo
+            for f in mine:
+                f.claimed = True
+        return mine
 
     def encode_pending(self, limit: int | None = None) -> int:
-        """Background job: encode the newest frames not yet claimed (at most ``limit``): the
-        newest is what the next chunk needs first. Returns how many it encoded."""
-        with self._lock:
-            todo = [f for f in reversed(self.frames) if not f.claimed]
-        mine = self._claim(todo[:limit] if limit else todo)
-        self._encode(mine)
+        """Background job: encode :meth:`take_pending`'s frames. Returns how many it encoded."""
+        from ht_service.server.batching import encode_frames
+
+        mine = self.take_pending(limit)
+        encode_frames([(self, mine)], metrics=self.metrics)
         return len(mine)
 
-    def compute(self, observation_time: float) -> TickResult:
-        """One chunk for ``observation_time``: encode only the frames not yet cached.
-
-        The audio side runs first: a frame that has just arrived is meanwhile being encoded by a
-        background job on another worker, so the two encoders overlap instead of adding up.
-        """
+    def plan_chunk(self, observation_time: float) -> ChunkPlan:
+        """A chunk's first phase: select its frames and cut its audio window (no model work)."""
         t_start = time.perf_counter()
         with self._lock:
             frames = list(self.frames)
+            t_obs = float(observation_time)
+            self._lag_records.append([t_obs, 0, frames[-1].t > t_obs + 1e-9])
         cur, idx = self._select(frames, observation_time)
         chosen = [frames[i] for i in idx]
         unique = list({id(f): f for f in chosen}.values())
         t0 = time.perf_counter()
-        audio_emb = None
+        spec = None
         end_sample = wanted = None
         audio_end_time = None
         real_fraction = 1.0
         gap_fraction = 0.0
-        t1 = t2 = t0
         window = None
         if self.frontend is not None:
             with self._lock:
@@ -318,10 +498,7 @@ class StreamSession:
                 window = self.frontend.window(end_sample=end_sample)
                 audio_end_time = self.frontend.time_of_sample(end_sample)
         if window is not None:
-            t1 = time.perf_counter()
-            spec = np.asarray(window.spectrogram, dtype=np.float32)
-            audio_emb = self.policy.embed_audio(spec[None])
-            t2 = time.perf_counter()
+            spec = np.asarray(window.spectrogram, dtype=np.float32)[None]
             real_fraction = float(window.real_fraction)
             # Audio that should be in the window but has not arrived (blocks stopped, or lag
             # behind the frame) is as missing as a gap: the window was clamped to what is held,
@@ -333,37 +510,61 @@ class StreamSession:
                 real_fraction = max(0.0, real_fraction * (1.0 - short_s / window_s))
                 gap_s = float(window.gap_samples) / rate * (1.0 - min(short_s / window_s, 1.0))
                 gap_fraction = min(1.0, (gap_s + short_s) / window_s)
-        mine = self._claim(unique)
-        mine_ids = {id(f) for f in mine}
-        cached = sum(1 for f in chosen if id(f) not in mine_ids)
-        self._encode(mine)
-        for f in unique:
-            f.done.wait()
-        t3 = time.perf_counter()
-        bad = [f for f in chosen if f.emb is None]
-        if bad:
-            raise InputError("jpeg", bad[0].error or "frame could not be encoded")
-        frame_emb = np.stack([f.emb for f in chosen])[None]  # type: ignore[misc]
-        actions = self.policy.head(frame_emb, audio_emb)[0]
-        t4 = time.perf_counter()
+        t1 = time.perf_counter()
+        return ChunkPlan(
+            session=self,
+            observation_time=float(observation_time),
+            chosen=chosen,
+            unique=unique,
+            spec=spec,
+            end_sample=end_sample,
+            wanted=wanted,
+            audio_end_time=audio_end_time,
+            real_fraction=real_fraction,
+            gap_fraction=gap_fraction,
+            select_ms=(t0 - t_start) * 1e3,
+            frontend_ms=(t1 - t0) * 1e3,
+        )
+
+    def finish_chunk(
+        self, plan: ChunkPlan, actions: np.ndarray, ms: dict[str, float]
+    ) -> TickResult:
+        """A chunk's last phase: the reply's fields from the plan and the head's actions."""
+        mine_ids = {id(f) for f in plan.mine}
+        cached = sum(1 for f in plan.chosen if id(f) not in mine_ids)
         self.frames_cached += cached
+        self.chunks += 1
         timings = {
             "decode_ms": 0.0,
-            "select_ms": (t0 - t_start) * 1e3,
-            "frontend_ms": (t1 - t0) * 1e3,
-            "audio_ms": (t2 - t1) * 1e3,
-            "vision_ms": (t3 - t2) * 1e3,  # encoding here, or waiting for a background encode
-            "head_ms": (t4 - t3) * 1e3,
-            "frames_encoded": float(len(mine)),
+            "select_ms": plan.select_ms,
+            "frontend_ms": plan.frontend_ms,
+            "audio_ms": ms["audio_ms"],
+            "vision_ms": ms["vision_ms"],  # encoding here, or waiting for a background encode
+            "head_ms": ms["head_ms"],
+            "frames_encoded": float(len(plan.mine)),
             "frames_cached": float(cached),
         }
         return TickResult(
             actions=actions,
-            audio_end_sample=end_sample,
-            audio_end_time=audio_end_time,
-            audio_real_fraction=real_fraction,
-            audio_gap_fraction=gap_fraction,
-            frame_times=[f.t for f in chosen],
+            audio_end_sample=plan.end_sample,
+            audio_end_time=plan.audio_end_time,
+            audio_real_fraction=plan.real_fraction,
+            audio_gap_fraction=plan.gap_fraction,
+            frame_times=[f.t for f in plan.chosen],
             timings=timings,
-            audio_wanted_end_sample=wanted,
+            audio_wanted_end_sample=plan.wanted,
         )
+
+    def compute(self, observation_time: float) -> TickResult:
+        """One chunk for ``observation_time``: encode only the frames not yet cached.
+
+        The audio side runs first: a frame that has just arrived is meanwhile being encoded by a
+        background job on another worker, so the two encoders overlap instead of adding up.
+        The same code serves a batch of several sessions' chunks (ht_service.server.batching).
+        """
+        from ht_service.server.batching import compute_chunks
+
+        out = compute_chunks([self.plan_chunk(observation_time)], metrics=self.metrics)[0]
+        if isinstance(out, BaseException):
+            raise out
+        return out

@@ -80,6 +80,10 @@ class Settings:
     verify_bundle: bool = True  # HT_VERIFY_BUNDLE: re-check hashes at load
     keep_warm: str = "sessions"  # HT_KEEP_WARM: off | sessions | always (server/warm.py)
     device: str = "cpu"  # HT_DEVICE: cpu | cuda[:N] | tensorrt[:N] (runtime.parse_device)
+    batch: bool = True  # HT_BATCH: sessions' encoder calls batched together (server/batching.py)
+    batch_max: int = 8  # HT_BATCH_MAX: most rows (chunks, frames) in one batched call
+    batch_wait_ms: float = 2.0  # HT_BATCH_WAIT_MS: how long a batch may wait for more items
+    frame_skip: bool = True  # HT_FRAME_SKIP: frames no coming chunk can select are not encoded
     extra: Mapping[str, str] = field(default_factory=dict)
 
     @classmethod
@@ -115,6 +119,7 @@ class Settings:
             "ort_threads": ("HT_ORT_THREADS", 1, 256),
             "max_jobs": ("HT_MAX_JOBS", 1, 1 << 16),
             "score_batch": ("HT_SCORE_BATCH", 1, 4096),
+            "batch_max": ("HT_BATCH_MAX", 1, 256),
         }
         for attr, (name, lo, hi) in ints.items():
             if e.get(name):
@@ -128,6 +133,7 @@ class Settings:
             "audio_wait_s": ("HT_AUDIO_WAIT_S", 0.0, 10.0),
             "audio_history_s": ("HT_AUDIO_HISTORY_S", 0.0, 60.0),
             "debug_infer_delay_s": ("HT_DEBUG_INFER_DELAY_S", 0.0, 60.0),
+            "batch_wait_ms": ("HT_BATCH_WAIT_MS", 0.0, 100.0),
         }
         for attr, (name, lo, hi) in floats.items():
             if e.get(name):
@@ -138,6 +144,9 @@ class Settings:
             kw["admission"] = _bool("HT_ADMISSION", e["HT_ADMISSION"])
         if e.get("HT_CAPACITY"):
             kw["capacity"] = _float("HT_CAPACITY", e["HT_CAPACITY"], 0.01, 1e6)
+        for attr, name in (("batch", "HT_BATCH"), ("frame_skip", "HT_FRAME_SKIP")):
+            if name in e:
+                kw[attr] = _bool(name, e[name])
         if e.get("HT_DEVICE"):
             from ht_service.runtime import parse_device
 

@@ -15,6 +15,7 @@ import numpy as np
 from starlette.websockets import WebSocket, WebSocketState
 
 from ht_service import wire
+from ht_service.server import batching
 from ht_service.server.errors import clean_message
 from ht_service.server.inputs import (
     InputError,
@@ -38,7 +39,9 @@ log = logging.getLogger("ht_service.server")
 
 PROTOCOL_VERSION = 1
 _MESSAGE_TYPES = frozenset({"hello", "audio", "frame", "act", "ping", "bye"})
-MAX_FRAMES_PER_JOB = 1  # background encodes stay short, so a chunk never waits long behind one
+# background encodes stay short, so a chunk never waits long behind one: one frame per session
+# per job (a batched job holds one frame of each session that has one)
+MAX_FRAMES_PER_JOB = 1
 _conn_ids = itertools.count(1)
 # close codes that mean "this client sent something wrong": one-line warnings in the log
 _CLIENT_FAULTS = frozenset({1003, 1009, 4400, 4409, 4422})
@@ -208,6 +211,8 @@ class StreamHandler:
             for task in (self._running, self._encoding):
                 if task is not None and not task.done():
                     task.cancel()
+            if self.session is not None:
+                log.info("session %s closed: %s", self.session.id, self.session.close())
             if self._admitted:
                 self.state.capacity.release(self.conn_id)
             if self._counted:
@@ -328,6 +333,8 @@ class StreamHandler:
             hello,
             self.settings.image_limits,
             audio_history_s=self.settings.audio_history_s,
+            frame_skip=self.settings.frame_skip,
+            metrics=self.metrics,
         )
         log.info(
             "session %s opened (robot %s, %d ch %d Hz %s, camera %.1f Hz, mode %s, "
@@ -379,6 +386,7 @@ class StreamHandler:
                     t_obs = opt_float(msg, "observation_time")
                     if t_obs is None:
                         t_obs = self.session.default_observation_time()
+                    self.session.note_request(t_obs)
                     await self._request(_Req("act", rid, t_obs, None, received))
                 elif kind == "ping":
                     await self._send(
@@ -445,17 +453,22 @@ class StreamHandler:
     async def _encode_frames(self) -> None:
         """Encode new frames in the background so a chunk request finds them cached."""
         assert self.session is not None
+        batch = batching.for_state(self.state)
         while self.session.has_unencoded():
             try:
-                res = await self.state.pool.run(
-                    "frames", self.session.encode_pending, MAX_FRAMES_PER_JOB, priority=1
-                )
+                if batch.enabled:
+                    await self.state.pool.run_batched(
+                        "frames", batch.frames, (self.session, MAX_FRAMES_PER_JOB), priority=1
+                    )
+                else:
+                    await self.state.pool.run(
+                        "frames", self.session.encode_pending, MAX_FRAMES_PER_JOB, priority=1
+                    )
             except PoolBusy:
                 return  # the chunk computation will encode what it needs
             except Exception:
                 log.exception("%s: background frame encoding failed", self.label)
                 return
-            self.metrics.frames_encoded_total.inc(res.value)
             bad = [f for f in self.session.frames if f.error]
             if bad:
                 self._fail(
@@ -499,13 +512,19 @@ class StreamHandler:
 
     async def _compute_loop(self, req: _Req | None) -> None:
         assert self.session is not None
+        batch = batching.for_state(self.state)
         while req is not None:
             started = time.perf_counter()
             waited = await self._wait_for_audio(req.observation_time)
             try:
-                res = await self.state.pool.run(
-                    req.kind, self.session.compute, req.observation_time
-                )
+                if batch.enabled:  # with other sessions' chunks waiting at the same moment
+                    res = await self.state.pool.run_batched(
+                        req.kind, batch.chunks, (self.session, req.observation_time)
+                    )
+                else:
+                    res = await self.state.pool.run(
+                        req.kind, self.session.compute, req.observation_time
+                    )
             except PoolBusy as exc:
                 await self._send(
                     {
@@ -566,7 +585,6 @@ class StreamHandler:
         timings["queue_ms"] = res.queue_s * 1e3
         timings["compute_ms"] = res.compute_s * 1e3
         self.metrics.frames_cache_hits_total.inc(int(timings.get("frames_cached", 0)))
-        self.metrics.frames_encoded_total.inc(int(timings.get("frames_encoded", 0)))
         skipped, self._skipped_ticks = self._skipped_ticks, 0
         msg = {
             "type": "chunk",
