@@ -228,16 +228,44 @@ def _cmd_score(args: argparse.Namespace) -> int:
     if not paths:
         print("ht score: no episode files given", file=sys.stderr)
         return 2
-    policy = BundlePolicy(bundle, threads=args.threads)
+    if not args.ray and (args.ray_address or args.actors):
+        print("ht score: --ray-address and --actors need --ray", file=sys.stderr)
+        return 2
 
     def progress(done: int, steps: int) -> None:
         if not args.quiet:
             print(f"\r{done}/{len(paths)} episodes, {steps} steps", end="", file=sys.stderr)
 
-    result = score_episodes(policy, paths, stride=args.stride, batch=args.batch, progress=progress)
+    if args.ray:
+        from ht_service.bundle import load_manifest
+        from ht_service.scoring_ray import score_episodes_ray
+
+        try:
+            result = score_episodes_ray(
+                bundle,
+                paths,
+                stride=args.stride,
+                batch=args.batch,
+                actors=args.actors,
+                threads=args.threads or 1,
+                address=args.ray_address,
+                progress=progress,
+            )
+        except (ValueError, ImportError) as exc:
+            print(f"ht score --ray: {exc}", file=sys.stderr)
+            return 2
+        # as BundlePolicy holds it (float32), so the table matches the local scorer's
+        manifest = load_manifest(bundle)
+        std_values = np.asarray(manifest["action_normalization"]["std"], dtype=np.float32)
+    else:
+        policy = BundlePolicy(bundle, threads=args.threads)
+        result = score_episodes(
+            policy, paths, stride=args.stride, batch=args.batch, progress=progress
+        )
+        std_values = policy.action_std
     if not args.quiet:
         print(file=sys.stderr)
-    std = np.asarray(policy.action_std, dtype=np.float64)
+    std = np.asarray(std_values, dtype=np.float64)
     data: dict[str, Any] = result.to_dict(std, include_steps=not args.no_steps)
     if args.json:
         text = json.dumps(data, indent=2)
@@ -303,7 +331,21 @@ def register(subparsers: Any) -> None:
     s.add_argument("--bundle", help="bundle folder (default: the default bundle)")
     s.add_argument("--stride", type=int, default=1, help="score every k-th control step")
     s.add_argument("--batch", type=int, default=16)
-    s.add_argument("--threads", type=int, default=None, help="ONNX Runtime threads")
+    s.add_argument(
+        "--threads", type=int, default=None, help="ONNX Runtime threads (per actor with --ray)"
+    )
+    s.add_argument(
+        "--ray", action="store_true", help="score on Ray: Ray Data over the files, an actor pool"
+    )
+    s.add_argument(
+        "--ray-address",
+        metavar="ADDR",
+        help="with --ray: 'auto' (this machine's cluster) or ray://host:10001; "
+        "default: a local Ray instance",
+    )
+    s.add_argument(
+        "--actors", type=int, default=None, help="with --ray: actor pool size (CPUs // threads)"
+    )
     s.add_argument("--json", metavar="PATH", help="write the result JSON ('-' for stdout)")
     s.add_argument("--csv", metavar="PATH", help="write the per-step CSV")
     s.add_argument("--episodes-csv", metavar="PATH", help="write the per-episode CSV")

@@ -140,12 +140,12 @@ class _RobotLoop:
         self.failed: list[int] = []
         self.outstanding: int | None = None
 
-    def run_until(self, done, timeout_s: float, what: str) -> None:
+    def run_until(self, done, timeout_s: float, what: str, ask: bool = True) -> None:
         deadline = time.monotonic() + timeout_s
         while not done():
             assert time.monotonic() < deadline, f"timed out after {timeout_s} s: {what}"
             self.client.send_packet(self.replay.poll())
-            if self.outstanding is None:
+            if self.outstanding is None and ask:
                 self.outstanding = self.client.request(self.clock.now())
             for chunk in self.client.poll():
                 assert chunk.request_id == self.outstanding
@@ -264,6 +264,7 @@ def test_robot_affinity_and_failover_when_its_replica_is_killed(tmp_path, episod
         assert failover_s < FAILOVER_BOUND_S
         assert pid_of[expected].wait(5) == -signal.SIGKILL
         # Nothing accepted is lost: every request was answered by a chunk, none failed or stale.
+        robot_loop.run_until(lambda: robot_loop.outstanding is None, 5, "the last answer", False)
         s = client.stats
         assert s.requests == s.chunks == len(robot_loop.answered) and robot_loop.failed == []
         assert s.stale_replies == 0 and s.expired_on_reconnect == 0
@@ -291,6 +292,7 @@ def test_robot_affinity_and_failover_when_its_replica_is_killed(tmp_path, episod
         robot_loop.run_until(
             lambda: len(robot_loop.answered) >= n_before + 5, 40, "chunks from the restarted one"
         )
+        robot_loop.run_until(lambda: robot_loop.outstanding is None, 5, "the last answer", False)
         back = robot_loop.answered[n_before]
         assert back[1].endswith(f":{procs[dead_port].pid}")
         assert s.expired_on_reconnect == 1 and len(robot_loop.failed) == 1
