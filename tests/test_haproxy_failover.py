@@ -47,6 +47,7 @@ def test_config_generator_validates_its_input() -> None:
     assert f"balance hdr({AFFINITY_HEADER})" in text and "hash-type consistent" in text
     assert "uri /readyz" in text and 'hdr Authorization "Bearer ${HT_TOKEN}"' in text
     assert "timeout tunnel 3600s" in text and "inter 300ms" in text
+    assert "option forwardfor" in text  # the replica sees the robot's address, not the proxy's
     assert "    server b 10.0.0.2:8002 check" in text
     for bad, msg in [
         ("", "no replicas"),

@@ -17,6 +17,10 @@ What it sets up, and why:
   connection (it died and its health check has not failed yet), every retry goes to another
   server at once. With the default (redispatch on the last retry only) a robot waited 2 s for
   a 502, because HAProxy pauses min(``timeout connect``, 1 s) before retrying the same server.
+- **The robot's address**: ``option forwardfor`` passes it in ``X-Forwarded-For``, which
+  uvicorn believes from 127.0.0.1 (its ``--forwarded-allow-ips`` default; set it, or
+  ``FORWARDED_ALLOW_IPS``, to the proxy's address when the proxy runs on another machine), so a
+  replica's loopback-only rule and per-address pending limits see the robot, not the proxy.
 - **WebSocket timeouts**: ``timeout tunnel`` governs an upgraded connection; the client's
   keepalive pings (1 s) keep it busy, so the tunnel timeout only ends sessions that went silent.
 
@@ -169,6 +173,9 @@ def render_config(replicas: list[Replica], options: HAProxyOptions | None = None
         "",
         "frontend ht",
         f"    bind {o.bind}",
+        # the robot's address for the replica (uvicorn trusts it from 127.0.0.1 by default):
+        # its loopback-only rule and per-address limits then see the robot, not the proxy
+        "    option forwardfor",
         "    default_backend ht_replicas",
         "",
         "backend ht_replicas",
