@@ -38,7 +38,8 @@ def test_bundle_layout_and_manifest(tiny) -> None:
     assert names == ["audio.onnx", "fusion.onnx", "manifest.json", "vision.onnx"]
     m = json.loads((path / "manifest.json").read_text())
     assert m["schema_version"] == 1 and m["format"] == "hearing-touch-bundle"
-    assert m["variant"] == "avid" and m["model_config"] == cfg.to_dict()
+    assert m["variant"] == "scratch" and m["model_config"] == cfg.to_dict()
+    assert m["weights"]["audio"]["origin"] == m["weights"]["vision"]["origin"] == "random"
     assert m["frame_offsets"] == [-45, -30, -15, 0] and m["horizon"] == 8 and m["default_h"] == 2
     assert m["control_rate_hz"] == 30.0 and m["camera_rate_hz"] == 30.0
     assert m["image"]["crop"] == cfg.image.crop and m["image"]["value_range"] == "0..255"

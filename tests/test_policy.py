@@ -18,6 +18,7 @@ from ht_service.policy.checkpoints import (  # noqa: E402
     load_checkpoint_file,
     load_encoders_file,
     load_pretrained,
+    load_pretrained_with_provenance,
 )
 from ht_service.policy.config import VARIANTS, ModelConfig, TrainConfig  # noqa: E402
 from ht_service.policy.encoders import (  # noqa: E402
@@ -174,8 +175,12 @@ def test_avid_and_r3m_checkpoints_land_in_the_policy(tmp_path: Path) -> None:
     assert set(parts) == {"audio_avid", "vision_r3m"}
     assert not any("lang" in k for k in parts["vision_r3m"])
     net = PolicyNet(ModelConfig.paper("avid"))
-    loaded = load_pretrained(net, encoders=tmp_path / "encoders.safetensors")
+    loaded, weights = load_pretrained_with_provenance(net, tmp_path / "encoders.safetensors")
     assert set(loaded) == {"vision", "audio"}
+    assert weights["audio"]["origin"] == "avid_audioset"
+    assert weights["audio"]["frontend_trained_on"] == "avid24k"
+    assert weights["audio"]["sha256"] == info["audio_avid_sha256"]
+    assert weights["vision"]["origin"] == "r3m" and weights["vision"]["source"] == "model.pt"
     for k, v in audio.items():
         torch.testing.assert_close(net.audio_encoder.state_dict()[k], v, rtol=0, atol=0)
     for k, v in vision.items():

@@ -40,6 +40,19 @@ def episodes(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return d
 
 
+@pytest.fixture(scope="module")
+def avid_encoders(episodes: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An in-domain AVID audio encoder from a one-epoch tiny `ht pretrain avid` run: the
+    `avid` and `frozen_audio` variants train only from pretrained audio weights."""
+    from ht_service.policy.avid import pretrain_avid
+    from ht_service.policy.config import AvidConfig
+
+    out = tmp_path_factory.mktemp("avid")
+    cfg = AvidConfig.tiny(epochs=1, clip_stride=4, batch_size=16, retrieval_n=8, num_threads=1)
+    pretrain_avid(episodes, out, cfg, progress=False)
+    return out / "encoders.safetensors"
+
+
 def test_frame_offsets_repeat_the_first_frame() -> None:
     ft = np.arange(100) / 30.0
     cur, idx = frame_indices_for_steps(ft, ft + 0.001, (-45, -30, -15, 0), 30.0)
@@ -115,12 +128,13 @@ def _fit(episodes: Path, run: Path, variant: str) -> tuple[list[dict], np.ndarra
 
 
 def test_loss_falls_and_tiny_model_fits_with_audio(episodes: Path, tmp_path: Path) -> None:
-    rows, err, phase = _fit(episodes, tmp_path / "avid", "avid")
+    # the paper's network with a random audio encoder (`avid` needs pretrained audio weights)
+    rows, err, phase = _fit(episodes, tmp_path / "av", "scratch")
     assert len(rows) == 20
     # (H-step chunks reaching past an unpredictable contact time keep a loss floor; the first
     # action is what must fit closely)
     assert rows[-1]["train_loss"] < 0.2 * rows[0]["train_loss"]
-    assert (tmp_path / "avid" / "loss.png").stat().st_size > 1000
+    assert (tmp_path / "av" / "loss.png").stat().st_size > 1000
     assert err[:, :3].mean() < 0.001  # metres; actions are 5 mm steps
     assert phase > 0.9  # descend vs slide is right almost everywhere
     # without audio the phase cannot be known (the camera does not see the contact)
@@ -134,9 +148,21 @@ def test_loss_falls_and_tiny_model_fits_with_audio(episodes: Path, tmp_path: Pat
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
-def test_each_variant_trains_one_epoch(variant: str, episodes: Path, tmp_path: Path) -> None:
-    rec = train(episodes, tmp_path / variant, ModelConfig.tiny(variant), TCFG, progress=False)
+def test_each_variant_trains_one_epoch(
+    variant: str, episodes: Path, tmp_path: Path, request: pytest.FixtureRequest
+) -> None:
+    needs_avid = variant in ("avid", "frozen_audio")
+    enc = request.getfixturevalue("avid_encoders") if needs_avid else None
+    rec = train(
+        episodes, tmp_path / variant, ModelConfig.tiny(variant), TCFG, encoders=enc,
+        progress=False,
+    )  # fmt: skip
     assert rec["variant"] == variant and rec["epochs_completed"] == 1
+    audio = rec["weights"]["audio"]
+    if variant == "vision_only":
+        assert audio is None
+    else:
+        assert audio["origin"] == ("avid_in_domain" if needs_avid else "random")
     assert np.isfinite(rec["final_train_loss"]) and np.isfinite(rec["best_val_loss"])
     net, cfg, norm = load_run(tmp_path / variant)
     assert cfg.variant == variant and (net.audio_encoder is None) == (variant == "vision_only")

@@ -78,6 +78,18 @@ def register(subparsers) -> None:
     )
     ev.set_defaults(func=_cmd_eval)
 
+    play = sub.add_parser(
+        "play", help="unlabelled exploratory episodes (random contact-making strokes)"
+    )
+    play.add_argument("--task", required=True, choices=TASK_NAMES)
+    play.add_argument("-n", type=_pos_int, required=True, help="number of episodes")
+    play.add_argument("--out", required=True, type=Path, help="output folder")
+    play.add_argument("--setting", default="train", choices=("train", "test"))
+    play.add_argument("--seed", type=_nonneg_int, default=0, help="first episode seed")
+    play.add_argument("--render", type=_render_size, default=(240, 320), help="HxW")
+    play.add_argument("--jpeg-quality", type=int, default=90)
+    play.set_defaults(func=_cmd_play)
+
     bench = sub.add_parser("bench", help="ms per control step with and without rendering")
     bench.add_argument("--task", default="spatula", choices=TASK_NAMES)
     bench.add_argument("--render", type=_render_size, default=(480, 640))
@@ -107,6 +119,25 @@ def _cmd_demos(args) -> int:
         task.close()
     summary = summarize(results)
     print(json.dumps({"task": args.task, "out": str(args.out), "summary": summary}), flush=True)
+    return 0
+
+
+def _cmd_play(args) -> int:
+    from client.sim.play import run_play_episode
+    from client.sim.tasks import make_task
+
+    if args.render is None:
+        print("--render none is not allowed for play: pre-training needs camera frames")
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    task = make_task(args.task, render_size=args.render, jpeg_quality=args.jpeg_quality)
+    try:
+        for k in range(args.n):
+            seed = args.seed + k
+            path = args.out / f"{args.task}_play_{args.setting}_{seed:05d}.h5"
+            print(json.dumps(run_play_episode(task, seed, args.setting, out_path=path)), flush=True)
+    finally:
+        task.close()
     return 0
 
 

@@ -32,9 +32,12 @@ __all__ = [
     "avid_audio_state",
     "byola_state",
     "convert_weights",
+    "encoders_file_info",
+    "encoders_info",
     "load_checkpoint_file",
     "load_encoders_file",
     "load_pretrained",
+    "load_pretrained_with_provenance",
     "r3m_vision_state",
 ]
 
@@ -210,6 +213,12 @@ def convert_weights(
         meta[f"{prefix}_source"] = Path(src).name
         if sha:
             meta[f"{prefix}_sha256"] = _sha256(Path(src))
+        if prefix == "audio_avid":
+            # the published AVID checkpoints were trained on AudioSet or Kinetics, on 257-bin
+            # linear spectrograms at 24 kHz (the avid24k frontend)
+            kinetics = "kinetics" in Path(src).name.lower()
+            meta["audio_avid_origin"] = "avid_kinetics" if kinetics else "avid_audioset"
+            meta["audio_avid_frontend"] = "avid24k"
 
     def byola_model(sd: dict[str, Any]) -> Any:
         return ByolaNTT2020(d=sd["fc.0.weight"].shape[0] if "fc.0.weight" in sd else 2048)
@@ -254,6 +263,71 @@ def load_encoders_file(path: str | Path) -> dict[str, dict[str, torch.Tensor]]:
     return parts
 
 
+def _file_metadata(p: Path) -> dict[str, str]:
+    if p.suffix != ".safetensors":
+        return {}
+    from safetensors import safe_open
+
+    with safe_open(str(p), framework="pt") as f:
+        return dict(f.metadata() or {})
+
+
+def encoders_file_info(path: str | Path) -> dict[str, dict[str, Any]]:
+    """Provenance of each part of an encoders file (``audio``: AVID audio, ``vision``: R3M,
+    ``byola``), from its metadata: ``ht pretrain avid`` output says in-domain AVID with its run
+    id; a ``convert-weights`` file names the published checkpoint (AudioSet AVID unless its name
+    says Kinetics) and its SHA-256. Each part records the frontend its weights were trained on
+    where that is known."""
+    from ht_service.policy.provenance import part
+
+    p = Path(path)
+    groups = set(load_encoders_file(p))
+    meta = _file_metadata(p)
+    out: dict[str, dict[str, Any]] = {}
+    if "audio_avid" in groups:
+        src = meta.get("audio_avid_source")
+        origin = meta.get("audio_avid_origin") or (
+            "avid_kinetics" if src and "kinetics" in src.lower() else "avid_audioset"
+        )
+        frontend = meta.get("audio_avid_frontend") or (
+            "avid24k" if origin in ("avid_audioset", "avid_kinetics") else None
+        )
+        out["audio"] = part(
+            origin, file=p.name, source=src, sha256=meta.get("audio_avid_sha256"),
+            run_id=meta.get("audio_avid_run_id"), frontend_trained_on=frontend,
+        )  # fmt: skip
+    if "vision_r3m" in groups:
+        out["vision"] = part(
+            "r3m", file=p.name, source=meta.get("vision_r3m_source"),
+            sha256=meta.get("vision_r3m_sha256"),
+        )  # fmt: skip
+    if "audio_byola" in groups:
+        out["byola"] = part("byola_published", file=p.name, source=meta.get("audio_byola_source"))
+    return out
+
+
+def _as_list(encoders: Any) -> list[Path]:
+    if encoders is None:
+        return []
+    if isinstance(encoders, (str, Path)):
+        return [Path(encoders)]
+    return [Path(e) for e in encoders]
+
+
+def encoders_info(encoders: Any) -> dict[str, dict[str, Any]]:
+    """:func:`encoders_file_info` over one or several files; a part given twice is an error."""
+    merged: dict[str, dict[str, Any]] = {}
+    for p in _as_list(encoders):
+        for k, v in encoders_file_info(p).items():
+            if k in merged:
+                raise ValueError(
+                    f"--encoders: {merged[k]['file']} and {p.name} both hold {k} weights; "
+                    "give each encoder once"
+                )
+            merged[k] = v
+    return merged
+
+
 def load_pretrained(
     net: nn.Module,
     encoders: str | Path | None = None,
@@ -263,10 +337,63 @@ def load_pretrained(
 ) -> dict[str, str]:
     """Initialise a :class:`PolicyNet` from converted/pretrained files; returns what was loaded.
 
-    ``encoders``: a file from :func:`convert_weights` (R3M vision and/or AVID audio).
-    ``byola``: the output of ``ht train-byola`` or a BYOL-A weight file (variant ``byola``).
-    The ``scratch`` variant loads vision only; ``vision_only`` has no audio encoder.
+    ``encoders``: one or several files from :func:`convert_weights` or ``ht pretrain avid``
+    (R3M vision and/or AVID audio). ``byola``: the output of ``ht train-byola`` or a BYOL-A
+    weight file (variant ``byola``). The ``scratch`` variant loads vision only; ``vision_only``
+    has no audio encoder. :func:`load_pretrained_with_provenance` also says where each
+    encoder's weights came from.
     """
+    return load_pretrained_with_provenance(net, encoders, byola, vision, audio)[0]
+
+
+def load_pretrained_with_provenance(
+    net: nn.Module,
+    encoders: Any = None,
+    byola: str | Path | None = None,
+    vision: bool = True,
+    audio: bool = True,
+) -> tuple[dict[str, str], dict[str, Any]]:
+    """:func:`load_pretrained`, plus the weights record (:mod:`ht_service.policy.provenance`):
+    ``{"vision": part, "audio": part or None}``, ``random`` where nothing was loaded."""
+    from ht_service.policy.model import PolicyNet
+    from ht_service.policy.provenance import part
+
+    if not isinstance(net, PolicyNet):
+        raise TypeError(f"net must be a PolicyNet, got {type(net).__name__}")
+    files = _as_list(encoders)
+    info = encoders_info(files)
+    loaded: dict[str, str] = {}
+    for p in files:
+        loaded.update(_load_pretrained_one(net, p, None, vision, audio))
+    if byola is not None:
+        loaded.update(_load_pretrained_one(net, None, byola, vision, audio))
+    weights: dict[str, Any] = {"vision": part("random"), "audio": None}
+    if "vision" in loaded:
+        weights["vision"] = info["vision"]
+    if net.audio_encoder is not None:
+        weights["audio"] = part("random")
+        if "audio" in loaded and byola is not None:
+            from ht_service.policy.byola import BYOLA_FORMAT
+
+            obj = load_checkpoint_file(byola)
+            fmt = obj.get("format") if isinstance(obj, Mapping) else None
+            origin = "byola_in_domain" if fmt == BYOLA_FORMAT else "byola_published"
+            weights["audio"] = part(origin, file=Path(byola).name, sha256=_sha256(Path(byola)))
+        elif "audio" in loaded and net.cfg.variant == "byola":
+            weights["audio"] = info["byola"]
+        elif "audio" in loaded:
+            weights["audio"] = info["audio"]
+    return loaded, weights
+
+
+def _load_pretrained_one(
+    net: nn.Module,
+    encoders: str | Path | None = None,
+    byola: str | Path | None = None,
+    vision: bool = True,
+    audio: bool = True,
+) -> dict[str, str]:
+    """One encoders file and/or one BYOL-A file into ``net`` (see :func:`load_pretrained`)."""
     from ht_service.policy.model import PolicyNet
 
     if not isinstance(net, PolicyNet):

@@ -1,4 +1,4 @@
-"""`ht train`, `ht train-byola` and `ht policy params|convert-weights|tsne`.
+"""`ht train`, `ht train-byola`, `ht pretrain avid` and `ht policy params|convert-weights|tsne`.
 
 Handlers import torch lazily so that `ht --help` stays fast.
 """
@@ -10,7 +10,7 @@ import json
 import logging
 import sys
 
-from ht_service.policy.config import VARIANTS
+from ht_service.policy.config import DEFAULT_VARIANT, VARIANTS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -20,7 +20,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--episodes", required=True, help="folder of episode .h5 files")
     t.add_argument("--out", required=True, help="run folder to write (model.pt, metrics, plots)")
     t.add_argument("--config", choices=["paper", "tiny"], default="paper")
-    t.add_argument("--variant", choices=VARIANTS, default="avid")
+    t.add_argument(
+        "--variant",
+        choices=VARIANTS,
+        default=DEFAULT_VARIANT,
+        help=f"default {DEFAULT_VARIANT} (random audio encoder); avid and frozen_audio need "
+        "AVID audio weights in --encoders",
+    )
     t.add_argument("--epochs", type=int, help="maximum epochs (default: config's, paper 100)")
     t.add_argument("--batch-size", type=int)
     t.add_argument("--lr", type=float)
@@ -43,7 +49,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="samples are every N-th control step of each episode, for training and validation "
         "(default 1: every step, the paper recipe; targets keep every step's actions)",
     )
-    t.add_argument("--encoders", help="converted R3M/AVID weights (ht policy convert-weights)")
+    t.add_argument(
+        "--encoders",
+        nargs="+",
+        metavar="FILE",
+        help="encoder weights: ht policy convert-weights output (R3M vision, AudioSet AVID "
+        "audio) and/or RUN/encoders.safetensors of ht pretrain avid (in-domain AVID audio)",
+    )
     t.add_argument("--byola", help="BYOL-A encoder weights (ht train-byola output) for byola")
     t.add_argument("--resume", action="store_true", help="continue from RUN/last.pt")
     t.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
@@ -64,6 +76,52 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     b.add_argument("--threads", type=int)
     b.add_argument("--no-progress", action="store_true")
     b.set_defaults(func=_train_byola)
+
+    pre = subparsers.add_parser("pretrain", help="self-supervised encoder pre-training")
+    psub = pre.add_subparsers(dest="pretrain_command", required=True)
+    a = psub.add_parser(
+        "avid",
+        help="AVID audio-visual instance discrimination (+ CMA) on a folder of episodes; writes "
+        "RUN/encoders.safetensors for ht train --encoders",
+    )
+    a.add_argument("--episodes", required=True, help="folder of episode .h5 files (any: play)")
+    a.add_argument("--out", required=True, help="run folder")
+    a.add_argument("--config", choices=["paper", "tiny"], default="paper")
+    a.add_argument("--epochs", type=int)
+    a.add_argument("--batch-size", type=int)
+    a.add_argument("--lr", type=float)
+    a.add_argument("--seed", type=int)
+    a.add_argument("--audio-width", type=int, help="AVID Conv2D stem width (64: the real one)")
+    a.add_argument("--video-width", type=int)
+    a.add_argument("--negatives", type=int, help="negatives per clip (AVID: 1024)")
+    a.add_argument("--temperature", type=float)
+    a.add_argument("--momentum", type=float, help="memory-bank momentum (AVID: 0.5)")
+    a.add_argument("--memory-size", type=int, help="at most this many training clips (slots)")
+    a.add_argument("--loss", choices=["nce", "infonce"])
+    a.add_argument(
+        "--same-episode-negatives",
+        type=float,
+        help="share of negatives from the clip's own episode (default 0: AVID's uniform)",
+    )
+    a.add_argument("--cma", action="store_true", help="add the cross-modal agreement stage")
+    a.add_argument("--cma-start-epoch", type=int)
+    a.add_argument("--clip-stride", type=int, help="one clip every N control steps")
+    a.add_argument("--crop", type=int, help="image crop (resize is crop * 8 / 7)")
+    a.add_argument("--retrieval-n", type=int, help="held-out clips for the retrieval check")
+    a.add_argument("--val-fraction", type=float)
+    a.add_argument("--frontend", help="audio frontend preset (default paper16k; avid24k when "
+                   "--init-audio holds AudioSet weights)")  # fmt: skip
+    a.add_argument(
+        "--init-audio",
+        help="start the audio network from AVID weights (converted encoders file or the AVID-CMA "
+        "checkpoint): fine-tuning",
+    )
+    a.add_argument("--resume", action="store_true", help="continue from RUN/last.pt")
+    a.add_argument("--device")
+    a.add_argument("--threads", type=int)
+    a.add_argument("--no-progress", action="store_true")
+    a.add_argument("--stop-after", type=int, help=argparse.SUPPRESS)
+    a.set_defaults(func=_pretrain_avid)
 
     p = subparsers.add_parser("policy", help="inspect models, convert pretrained weights, t-SNE")
     sub = p.add_subparsers(dest="policy_command", required=True)
@@ -99,7 +157,7 @@ def _logging() -> None:
 def _train(args: argparse.Namespace) -> int:
     _logging()
     from ht_service.policy.config import ModelConfig, TrainConfig
-    from ht_service.policy.train import train
+    from ht_service.policy.train import check_pretrained_audio, train
 
     overrides = {}
     for key in ("epochs", "batch_size", "lr", "patience", "val_fraction", "max_train_episodes",
@@ -118,6 +176,11 @@ def _train(args: argparse.Namespace) -> int:
         mcfg_over[key] = args.frontend
     cfg = ModelConfig.named(args.config, args.variant, **mcfg_over)
     tcfg = TrainConfig.named(args.config, **overrides)
+    try:
+        check_pretrained_audio(cfg, args.encoders, bool(args.frontend))
+    except ValueError as exc:  # the usage error, before any data is read
+        print(f"ht train: {exc}", file=sys.stderr)
+        return 2
     record = train(
         args.episodes,
         args.out,
@@ -129,7 +192,58 @@ def _train(args: argparse.Namespace) -> int:
         stop_after_epochs=args.stop_after,
         progress=not args.no_progress,
         device=args.device,
+        frontend_chosen=bool(args.frontend),
     )
+    print(json.dumps(record, indent=2))
+    return 0
+
+
+def _pretrain_avid(args: argparse.Namespace) -> int:
+    _logging()
+    from ht_service.policy.avid import pretrain_avid
+    from ht_service.policy.config import AvidConfig
+
+    overrides: dict = {}
+    names = {"epochs": "epochs", "batch_size": "batch_size", "lr": "lr", "seed": "seed",
+             "audio_width": "audio_width", "video_width": "video_width",
+             "negatives": "num_negatives", "temperature": "temperature", "momentum": "momentum",
+             "memory_size": "memory_size", "loss": "loss", "cma_start_epoch": "cma_start_epoch",
+             "clip_stride": "clip_stride", "retrieval_n": "retrieval_n",
+             "val_fraction": "val_fraction", "frontend": "frontend_preset",
+             "same_episode_negatives": "same_episode_negatives"}  # fmt: skip
+    for arg, field in names.items():
+        v = getattr(args, arg)
+        if v is not None:
+            overrides[field] = v
+    if args.cma:
+        overrides["cma"] = True
+    if args.crop:
+        overrides["crop"] = args.crop
+        overrides["resize_short"] = round(args.crop * 8 / 7)
+    if args.threads:
+        overrides["num_threads"] = args.threads
+    if args.init_audio and not args.frontend:
+        from ht_service.policy.avid import init_audio_frontend
+
+        trained_on = init_audio_frontend(args.init_audio)
+        if trained_on:
+            overrides["frontend_preset"] = trained_on
+            print(
+                f"ht pretrain avid: --init-audio weights were trained on the {trained_on!r} "
+                "frontend; using it (pass --frontend to choose another)",
+                file=sys.stderr,
+            )
+    if args.init_audio and "audio_width" not in overrides:
+        overrides["audio_width"] = 64  # the published network
+    try:
+        cfg = AvidConfig.named(args.config, **overrides)
+        record = pretrain_avid(
+            args.episodes, args.out, cfg, init_audio=args.init_audio, resume=args.resume,
+            progress=not args.no_progress, device=args.device, stop_after_epochs=args.stop_after,
+        )  # fmt: skip
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"ht pretrain avid: {exc}", file=sys.stderr)
+        return 2
     print(json.dumps(record, indent=2))
     return 0
 

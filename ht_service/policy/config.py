@@ -16,9 +16,21 @@ from typing import Any, Self
 
 from ht_service.imaging import ImageSpec
 
-__all__ = ["VARIANTS", "ByolConfig", "ModelConfig", "TrainConfig"]
+__all__ = [
+    "AUDIO_PRETRAINED_VARIANTS",
+    "DEFAULT_VARIANT",
+    "VARIANTS",
+    "AvidConfig",
+    "ByolConfig",
+    "ModelConfig",
+    "TrainConfig",
+]
 
 VARIANTS = ("avid", "scratch", "vision_only", "byola", "frozen_audio", "mlp_fusion")
+# Variants whose name promises a pretrained AVID audio encoder: training them without one is an
+# error (the `scratch` variant is the same network with a random audio encoder).
+AUDIO_PRETRAINED_VARIANTS = ("avid", "frozen_audio")
+DEFAULT_VARIANT = "scratch"
 
 
 def _from_dict(cls, d: dict[str, Any]):
@@ -74,7 +86,7 @@ class _ConfigMixin:
 class ModelConfig(_ConfigMixin):
     """The policy network and its inputs."""
 
-    variant: str = "avid"
+    variant: str = DEFAULT_VARIANT
     # outputs
     horizon: int = 8  # H predicted actions (must cover h + serving latency in steps)
     default_h: int = 2  # actions executed before re-planning
@@ -150,11 +162,11 @@ class ModelConfig(_ConfigMixin):
 
     # -- presets ---------------------------------------------------------------------------
     @classmethod
-    def paper(cls, variant: str = "avid", **overrides: Any) -> ModelConfig:
+    def paper(cls, variant: str = DEFAULT_VARIANT, **overrides: Any) -> ModelConfig:
         return cls(variant=variant, **overrides)
 
     @classmethod
-    def tiny(cls, variant: str = "avid", **overrides: Any) -> ModelConfig:
+    def tiny(cls, variant: str = DEFAULT_VARIANT, **overrides: Any) -> ModelConfig:
         base = dict(
             image=ImageSpec(resize_short=72, crop=64),
             vision_width=8,
@@ -170,7 +182,7 @@ class ModelConfig(_ConfigMixin):
         return cls(variant=variant, **base)
 
     @classmethod
-    def named(cls, name: str, variant: str = "avid", **overrides: Any) -> ModelConfig:
+    def named(cls, name: str, variant: str = DEFAULT_VARIANT, **overrides: Any) -> ModelConfig:
         if name == "paper":
             return cls.paper(variant, **overrides)
         if name == "tiny":
@@ -300,6 +312,110 @@ class ByolConfig(_ConfigMixin):
         base = dict(
             epochs=2, batch_size=32, feature_d=64, channels=8, proj_size=32, proj_dim=64,
             mixup_memory=64,
+        )  # fmt: skip
+        base.update(overrides)
+        return cls(**base)
+
+
+@dataclass(frozen=True)
+class AvidConfig(_ConfigMixin):
+    """AVID cross-modal instance discrimination (``ht pretrain avid``; docs/training.md).
+
+    Defaults follow AVID-CMA's ``configs/main/avid/audioset/Cross-N1024.yaml`` (Morgado et al.,
+    CVPR 2021): Adam lr 5e-4, weight decay 1e-5, projection heads 512-512-128, 1024 negatives
+    drawn from memory banks updated with momentum 0.5, temperature 0.07, NCE with a partition
+    function fixed from the first batch, 2 s of audio against a short video clip (8 frames).
+    The visual network is a small R(2+1)D (docs/training.md), not AVID's R(2+1)D-18.
+    """
+
+    epochs: int = 40
+    batch_size: int = 64  # AVID: 160 per 8 GPUs; 64 fits one machine
+    lr: float = 5e-4
+    weight_decay: float = 1e-5
+    seed: int = 0
+    # networks
+    audio_width: int = 64  # AVID Conv2D depth 10, the policy's audio encoder (64: the real one)
+    video_width: int = 32  # small R(2+1)D stem width (stages w, 2w, 4w, 8w)
+    proj_dims: tuple[int, ...] = (512, 512, 128)  # AVID's heads: Linear-ReLU-Linear-ReLU-Linear
+    # the objective
+    num_negatives: int = 1024
+    momentum: float = 0.5  # memory-bank EMA: slot <- normalise(m * slot + (1 - m) * embedding)
+    temperature: float = 0.07
+    loss: str = "nce"  # "nce" (AVID's) or "infonce" (softmax over the positive and negatives)
+    # memory bank: one slot per training clip; more clips than this are subsampled evenly
+    memory_size: int | None = None
+    # share of the negatives drawn from the clip's own episode, at least same_episode_gap_s
+    # away in time (0: AVID's uniform negatives). Between episodes, per-episode looks (colours)
+    # and sound (room, microphone gains) are drawn independently, and a few dozen episodes let
+    # the networks pair them up by memorising; negatives from the same episode leave only what
+    # sight and sound share over time (motion, contact) to tell clips apart
+    same_episode_negatives: float = 0.0
+    same_episode_gap_s: float = 1.0
+    # cross-modal agreement (AVID-CMA): from epoch cma_start_epoch, add within-modal
+    # discrimination of each clip's pos_k agreed neighbours (consensus of audio and video
+    # similarity in the memory banks) against num_negatives_within negatives
+    cma: bool = False
+    cma_start_epoch: int = 1
+    cma_pos_k: int = 32
+    cma_num_negatives_within: int = 64
+    cma_type: str = "consensus"  # consensus | union | video | audio
+    cma_resample_every: int = 10  # epochs between re-computing the agreements
+    # data
+    frontend_preset: str = "paper16k"  # the policy's default; avid24k for AudioSet weights
+    clip_offsets: tuple[int, ...] = (-56, -48, -40, -32, -24, -16, -8, 0)  # frames at 30 Hz
+    frame_rate_hz: float = 30.0
+    resize_short: int = 128
+    crop: int = 112
+    clip_stride: int = 15  # one clip every this many control steps of every episode
+    val_fraction: float = 0.2  # held-out episodes (retrieval check), split by episode
+    retrieval_n: int = 100  # held-out clips the retrieval check ranks among (evenly spaced)
+    aug_p: float = 0.5  # random crop (one per clip) instead of the centre crop
+    audio_std_floor: float = 1e-3
+    num_threads: int | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "batch_size", "audio_width", "video_width", "num_negatives",
+                     "clip_stride", "retrieval_n", "cma_pos_k", "cma_num_negatives_within",
+                     "cma_start_epoch", "cma_resample_every", "resize_short", "crop"):  # fmt: skip
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+                raise ValueError(f"AvidConfig.{name} must be a positive int, got {v!r}")
+        if self.batch_size < 2:
+            raise ValueError("AvidConfig.batch_size must be at least 2 (BatchNorm)")
+        if not 0.0 <= self.momentum < 1.0:
+            raise ValueError(f"AvidConfig.momentum must be in [0, 1), got {self.momentum!r}")
+        if not self.temperature > 0:
+            raise ValueError(f"AvidConfig.temperature must be positive, got {self.temperature!r}")
+        if self.loss not in ("nce", "infonce"):
+            raise ValueError(f"AvidConfig.loss must be 'nce' or 'infonce', got {self.loss!r}")
+        if self.cma_type not in ("consensus", "union", "video", "audio"):
+            raise ValueError(f"AvidConfig.cma_type: unknown {self.cma_type!r}")
+        if self.memory_size is not None and self.memory_size < 2:
+            raise ValueError(f"AvidConfig.memory_size must be >= 2, got {self.memory_size!r}")
+        if not self.proj_dims or any(int(d) <= 0 for d in self.proj_dims):
+            raise ValueError(f"AvidConfig.proj_dims must be positive ints, got {self.proj_dims}")
+        offs = self.clip_offsets
+        if not offs or list(offs) != sorted(offs) or offs[-1] > 0:
+            raise ValueError(f"clip_offsets must be increasing and end at or before 0: {offs}")
+        if self.crop > self.resize_short:
+            raise ValueError(f"crop ({self.crop}) must not exceed resize_short")
+        if not 0.0 <= self.same_episode_negatives <= 1.0 or self.same_episode_gap_s < 0:
+            raise ValueError("same_episode_negatives must be in [0, 1], same_episode_gap_s >= 0")
+        if not 0.0 <= self.val_fraction < 1.0 or not 0.0 <= self.aug_p <= 1.0:
+            raise ValueError("val_fraction must be in [0, 1) and aug_p in [0, 1]")
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> AvidConfig:
+        return cls(**overrides)
+
+    @classmethod
+    def tiny(cls, **overrides: Any) -> AvidConfig:
+        """Seconds on a CPU: the policy's tiny audio width (8), so the output loads into
+        ``ModelConfig.tiny()``; 4 frames at 64 pixels."""
+        base = dict(
+            epochs=4, batch_size=32, lr=3e-3, audio_width=8, video_width=8, proj_dims=(64, 32),
+            num_negatives=64, clip_offsets=(-45, -30, -15, 0), resize_short=72, crop=64,
+            clip_stride=10, retrieval_n=32,
         )  # fmt: skip
         base.update(overrides)
         return cls(**base)

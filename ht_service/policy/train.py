@@ -21,8 +21,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ht_service.policy.checkpoints import load_pretrained
-from ht_service.policy.config import ModelConfig, TrainConfig
+from ht_service.policy.checkpoints import encoders_info, load_pretrained_with_provenance
+from ht_service.policy.config import AUDIO_PRETRAINED_VARIANTS, ModelConfig, TrainConfig
 from ht_service.policy.dataset import (
     StepDataset,
     apply_audio_normalization,
@@ -37,7 +37,7 @@ from ht_service.policy.model import PolicyNet, count_parameters
 from ht_service.policy.normalization import Normalization
 from ht_service.policy.run import MODEL_FORMAT, atomic_torch_save
 
-__all__ = ["masked_mse", "train"]
+__all__ = ["check_pretrained_audio", "masked_mse", "train"]
 
 log = logging.getLogger(__name__)
 
@@ -120,6 +120,45 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
+AVID_AUDIO_VARIANTS = ("avid", "frozen_audio", "mlp_fusion")  # variants with the AVID encoder
+
+
+def check_pretrained_audio(
+    cfg: ModelConfig, encoders: Any = None, frontend_chosen: bool = False
+) -> tuple[ModelConfig, dict[str, Any] | None, str]:
+    """Before any data is read: refuse ``avid`` / ``frozen_audio`` without AVID audio weights,
+    and select the frontend the weights were trained on (AudioSet AVID: ``avid24k``) unless
+    ``frontend_chosen`` (the user passed one). Returns the config to train, the AVID audio
+    provenance (or None) and who chose the frontend (``weights``, ``user`` or ``default``)."""
+    info = encoders_info(encoders).get("audio") if encoders else None
+    if cfg.variant in AUDIO_PRETRAINED_VARIANTS and info is None:
+        given = "no --encoders" if not encoders else "--encoders without AVID audio weights"
+        raise ValueError(
+            f"variant {cfg.variant!r} means a pretrained AVID audio encoder, but {given} was "
+            "given. Pass --encoders with AVID audio weights: RUN/encoders.safetensors from "
+            "`ht pretrain avid` (in-domain), or `ht policy convert-weights --avid "
+            "AVID_Audioset_Cross-N1024_checkpoint.pth.tar --out FILE` (AudioSet); for the same "
+            "network with a random audio encoder use --variant scratch"
+        )
+    chosen_by = "user" if frontend_chosen else "default"
+    if info is None or cfg.variant not in AVID_AUDIO_VARIANTS:
+        return cfg, None, chosen_by
+    trained_on = info.get("frontend_trained_on")
+    if trained_on and trained_on != cfg.frontend_preset:
+        if frontend_chosen:
+            log.warning(
+                "the AVID audio weights were trained on the %r frontend; training them on %r as "
+                "asked (--frontend)", trained_on, cfg.frontend_preset,
+            )  # fmt: skip
+        else:
+            log.info("AVID audio weights trained on %r: using that frontend", trained_on)
+            cfg = cfg.replace(frontend_preset=trained_on)
+            chosen_by = "weights"
+    elif trained_on and not frontend_chosen:
+        chosen_by = "weights"
+    return cfg, info, chosen_by
+
+
 def train(
     episodes: str | Path | list,
     out: str | Path,
@@ -133,11 +172,15 @@ def train(
     progress: bool = True,
     device: str | None = None,
     frontend: ModuleType | None = None,
+    frontend_chosen: bool = False,
 ) -> dict[str, Any]:
     """Train a policy on a folder of episodes into run folder ``out``; returns the record.
 
-    ``stop_after_epochs`` ends the process-level loop early as an interruption would (tests and
-    time-boxed jobs); ``resume`` continues from ``out/last.pt``.
+    ``encoders``: one or several converted encoder files (``--encoders``); ``avid`` and
+    ``frozen_audio`` require AVID audio weights among them (:func:`check_pretrained_audio`),
+    whose training frontend is selected unless ``frontend_chosen``. ``stop_after_epochs`` ends
+    the process-level loop early as an interruption would (tests and time-boxed jobs);
+    ``resume`` continues from ``out/last.pt``.
     """
     out = Path(out)
     last_path = out / "last.pt"
@@ -150,6 +193,9 @@ def train(
         tcfg = TrainConfig.from_dict(state["train_config"])
     cfg = cfg or ModelConfig.paper()
     tcfg = tcfg or TrainConfig.paper()
+    frontend_chosen_by = "default"
+    if state is None:
+        cfg, _, frontend_chosen_by = check_pretrained_audio(cfg, encoders, frontend_chosen)
     if tcfg.num_threads:
         torch.set_num_threads(int(tcfg.num_threads))
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -204,7 +250,7 @@ def train(
     net = PolicyNet(cfg)
     pretrained: dict[str, str] = {}
     if state is None:
-        pretrained = load_pretrained(
+        pretrained, weights = load_pretrained_with_provenance(
             net, encoders=encoders, byola=byola, audio=cfg.variant != "scratch"
         )
         if cfg.has_audio and "audio" not in pretrained and cfg.variant != "scratch":
@@ -212,8 +258,14 @@ def train(
                 "variant %r: no pretrained audio weights given; audio encoder starts random",
                 cfg.variant,
             )
+        if "vision" not in pretrained:
+            log.warning("no R3M vision weights given (--encoders): vision encoder starts random")
+        if weights["audio"] is not None:
+            weights["audio"]["frontend"] = cfg.audio_preset
+            weights["audio"]["frontend_chosen_by"] = frontend_chosen_by
     else:
         pretrained = state.get("pretrained", {})
+        weights = state.get("weights") or {}
     net.to(dev)
     params = [p for p in net.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=tcfg.lr, weight_decay=tcfg.weight_decay)
@@ -329,6 +381,7 @@ def train(
                 "split": {"train": train_names, "val": val_names},
                 "normalization": norm.to_dict(),
                 "pretrained": pretrained,
+                "weights": weights,
             },
             last_path,
         )
@@ -370,6 +423,7 @@ def train(
         "n_val_samples": len(val_ds),
         "skipped_episodes": bad,
         "pretrained": pretrained,
+        "weights": weights,
         "parameters": count_parameters(net),
         "device": str(dev),
         "torch": torch.__version__,

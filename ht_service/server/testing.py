@@ -75,11 +75,13 @@ def make_tiny_bundle(
     out_dir: Any,
     check_episodes: Any = (),
     *,
-    variant: str = "avid",
+    variant: str = "scratch",
     seed: int = 0,
 ) -> tuple[Any, Any, Any, Any]:
     """A bundle of P's real ``PolicyNet`` (``ModelConfig.tiny()``, random weights, non-trivial
-    action and audio normalisation), exported and checked. Needs torch.
+    action and audio normalisation), exported and checked. Needs torch. The default variant is
+    ``scratch`` (the paper's network with a random audio encoder): random weights are never
+    labelled ``avid``; the manifest's ``weights`` says ``random`` for every encoder.
 
     Returns ``(net, cfg, norm, bundle_path)`` so tests can compare served actions with torch.
     """
@@ -89,6 +91,7 @@ def make_tiny_bundle(
     from ht_service.export import export_bundle
     from ht_service.frontend import FrontendConfig
     from ht_service.policy import ModelConfig, Normalization, PolicyNet
+    from ht_service.policy.provenance import part
 
     torch.manual_seed(seed)
     cfg = ModelConfig.tiny(variant=variant)
@@ -111,7 +114,13 @@ def make_tiny_bundle(
         norm,
         out_dir,
         check_episodes=list(check_episodes),
-        training={"test_bundle": True},
+        training={
+            "test_bundle": True,
+            "weights": {
+                "vision": part("random"),
+                "audio": part("random") if cfg.has_audio else None,
+            },
+        },
         overwrite=True,
     )
     return net, cfg, norm, path
