@@ -251,7 +251,7 @@ def _cmd_score(args: argparse.Namespace) -> int:
                 address=args.ray_address,
                 progress=progress,
             )
-        except (ValueError, ImportError) as exc:
+        except (ValueError, ImportError, ConnectionError) as exc:  # no cluster at the address
             print(f"ht score --ray: {exc}", file=sys.stderr)
             return 2
         # as BundlePolicy holds it (float32), so the table matches the local scorer's

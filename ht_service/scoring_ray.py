@@ -96,7 +96,12 @@ def score_episodes_ray(
     a remote cluster through Ray Client. ``actors``: the pool size (default: the cluster's CPUs
     // ``threads``). The Ray instance started here is shut down at the end.
     """
-    import ray
+    try:
+        import ray
+    except ImportError as exc:
+        raise ImportError(
+            f"Ray is not installed ({exc}): pip install 'hearing-touch[ray]' (ray[data])"
+        ) from exc
 
     from ht_service.bundle import verify_bundle
 
