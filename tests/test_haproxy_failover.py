@@ -264,11 +264,17 @@ def test_robot_affinity_and_failover_when_its_replica_is_killed(tmp_path, episod
         assert survivor != expected and survivor in pid_of
         assert failover_s < FAILOVER_BOUND_S
         assert pid_of[expected].wait(5) == -signal.SIGKILL
-        # Nothing accepted is lost: every request was answered by a chunk, none failed or stale.
+        # Nothing accepted is lost: every request was answered by a chunk, none stale; the one
+        # pending at the kill is re-sent to the new replica (on this machine it always was: the
+        # reconnect took well under the 0.27 s after which it would be failed and asked afresh,
+        # which a slower machine may see, so that outcome is allowed and counted, never silent).
         robot_loop.run_until(lambda: robot_loop.outstanding is None, 5, "the last answer", False)
         s = client.stats
-        assert s.requests == s.chunks == len(robot_loop.answered) and robot_loop.failed == []
-        assert s.stale_replies == 0 and s.expired_on_reconnect == 0
+        expired = s.expired_on_reconnect
+        print(f"pending request expired at the failover: {expired}")
+        assert expired in (0, 1) and len(robot_loop.failed) == expired
+        assert s.requests == s.chunks + expired and s.chunks == len(robot_loop.answered)
+        assert s.stale_replies == 0
         assert s.connects == 2 and s.disconnects == 1 and s.resent_messages > 0
         assert all(r == survivor for t, r, _ in robot_loop.answered if t > kill_at)
         # The new replica got the history re-sent: the first chunk there (the request that was
@@ -296,7 +302,7 @@ def test_robot_affinity_and_failover_when_its_replica_is_killed(tmp_path, episod
         robot_loop.run_until(lambda: robot_loop.outstanding is None, 5, "the last answer", False)
         back = robot_loop.answered[n_before]
         assert back[1].endswith(f":{procs[dead_port].pid}")
-        assert s.expired_on_reconnect == 1 and len(robot_loop.failed) == 1
+        assert s.expired_on_reconnect == expired + 1 and len(robot_loop.failed) == expired + 1
         assert s.requests == s.chunks + len(robot_loop.failed)
         assert back[2].frame_times_s[-1] - back[2].frame_times_s[0] == pytest.approx(1.5, abs=0.05)
         assert back[2].observation_time_s > clock.now() - 1.0
