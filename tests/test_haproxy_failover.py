@@ -23,7 +23,7 @@ from live_service import free_port
 
 from client.clocks import WallClock
 from client.sources.replay import EpisodeReplay
-from client.stream import AFFINITY_HEADER, REPLICA_HEADER, StreamClient
+from client.stream import AFFINITY_HEADER, REPLICA_HEADER, StreamClient, affinity_key
 from ht_service.scale.haproxy import HAProxyOptions, parse_replicas, render_config
 
 HAPROXY = shutil.which("haproxy")
@@ -61,6 +61,17 @@ def test_config_generator_validates_its_input() -> None:
             parse_replicas(bad)
     with pytest.raises(ValueError, match="token_env"):
         render_config(reps, HAProxyOptions(token_env="HT TOKEN"))
+
+
+def test_affinity_key_is_a_stable_header_value() -> None:
+    assert affinity_key("panda-left") == "panda-left"
+    odd = affinity_key("bras gauche é\r\nX-Evil: 1")  # not a header token: a digest, stable
+    assert odd == affinity_key("bras gauche é\r\nX-Evil: 1") and odd.startswith("sha256-")
+    assert odd.isascii() and " " not in odd and len(odd) == 7 + 32
+    assert affinity_key(None) != affinity_key(None)  # one random id per client object
+    c = StreamClient("ws://127.0.0.1:9/v1/stream", audio_rate_hz=16000, audio_channels=1,
+                     audio_dtype="int16", camera_rate_hz=30.0)  # fmt: skip
+    assert c.affinity_key.startswith("anon-") and len(c.affinity_key) == 5 + 32
 
 
 @needs_haproxy
