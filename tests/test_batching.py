@@ -188,7 +188,16 @@ async def _two_robots(base: str, streams, acts):
     start = asyncio.Event()
 
     async def go():
-        await asyncio.sleep(0.3)  # background encodes of the streamed frames are done
+        # the acts start once every streamed frame is encoded or has left the buffer (a batch
+        # waits for a second robot only while the pool has nothing else queued)
+        want = sum(1 for ev in streams for e in ev if e[2] == "frame")
+        async with httpx.AsyncClient() as client:
+            for _ in range(600):
+                text = (await client.get(base + "/metrics", timeout=10)).text
+                done = _metric(text, "ht_frames_encoded_total")
+                if done + _metric(text, "ht_frames_skipped_total") >= want:  # all handled
+                    break
+                await asyncio.sleep(0.05)
         start.set()
 
     res = await asyncio.gather(*(_robot(url, ev, acts, start) for ev in streams), go())

@@ -54,16 +54,18 @@ def _run_rows(
     outs = []
     for lo in range(0, len(x), step):
         outs.append(fn(x[lo : lo + step]))
-        who = {owners[i] for i in range(lo, min(lo + step, len(x)))}
+        who = {
+            id(sessions[owners[i]]): sessions[owners[i]] for i in range(lo, min(lo + step, len(x)))
+        }
         shared = len(who) > 1
-        for i in who:
-            s = sessions[i]
-            if encoder == "vision":
-                s.vision_calls += 1
-                s.vision_shared_calls += int(shared)
-            else:
-                s.audio_calls += 1
-                s.audio_shared_calls += int(shared)
+        for s in who.values():
+            with s._lock:
+                if encoder == "vision":
+                    s.vision_calls += 1
+                    s.vision_shared_calls += int(shared)
+                else:
+                    s.audio_calls += 1
+                    s.audio_shared_calls += int(shared)
         if metrics is not None:
             metrics.encoder_calls_total.labels(encoder=encoder).inc()
             metrics.encoder_rows_total.labels(encoder=encoder).inc(min(step, len(x) - lo))
@@ -84,6 +86,25 @@ def encode_frames(
     encoded. A frame that does not decode gets its error; an encoder failure marks every frame
     and raises."""
     sessions = [s for s, _ in groups]
+    try:
+        return _encode_frames(groups, sessions, metrics, max_rows, in_chunk)
+    finally:
+        # whatever failed, no claimed frame is left for a chunk to wait on forever
+        for _, entries in groups:
+            for f in entries:
+                if not f.done.is_set():
+                    f.error = f.error or "the frame's encoder job failed"
+                    f.raw = None
+                    f.done.set()
+
+
+def _encode_frames(
+    groups: Sequence[tuple[StreamSession, list[FrameEntry]]],
+    sessions: list[StreamSession],
+    metrics: Any,
+    max_rows: int | None,
+    in_chunk: bool,
+) -> list[int]:
     rows: list[tuple[int, FrameEntry]] = []
     images = []
     for gi, (session, entries) in enumerate(groups):
@@ -118,20 +139,29 @@ def encode_frames(
         f.done.set()
         counts[gi] += 1
     for gi, s in enumerate(sessions):
-        s.frames_encoded += counts[gi]
-        if in_chunk:
-            s.frames_encoded_in_chunks += counts[gi]
+        with s._lock:
+            s.frames_encoded += counts[gi]
+            if in_chunk:
+                s.frames_encoded_in_chunks += counts[gi]
     if metrics is not None:
         metrics.frames_encoded_total.inc(len(rows))
     return counts
 
 
 def compute_chunks(
-    plans: Sequence[ChunkPlan], *, metrics: Any = None, max_rows: int | None = None
+    plans: Sequence[ChunkPlan],
+    *,
+    metrics: Any = None,
+    max_rows: int | None = None,
+    deliver: Callable[[int, Any], None] | None = None,
 ) -> list[TickResult | BaseException]:
     """The encoders and the head for planned chunks of one or more sessions (one plan per
     session): one result per plan, a :class:`TickResult` or the error that chunk alone met (a
-    frame that did not decode). An encoder failure raises (every chunk of the batch fails)."""
+    frame that did not decode). An encoder failure raises (every chunk of the batch fails).
+
+    Chunks whose frames are all cached get their head (together) before the others' frames are
+    encoded, and ``deliver(i, result)`` hands them over at once: one robot's uncached frames do
+    not delay another robot's chunk."""
 
     results: list[Any] = [None] * len(plans)
     if not plans:
@@ -158,44 +188,63 @@ def compute_chunks(
     # claimed only now: a background encode on another worker may take a new frame meanwhile
     for p in plans:
         p.mine = p.session._claim(p.unique)
-    todo = [(p.session, p.mine) for p in plans if p.mine]
-    if todo:
-        encode_frames(todo, metrics=metrics, max_rows=max_rows, in_chunk=True)
-    for p in plans:
-        for f in p.unique:
-            f.done.wait()
     t2 = time.perf_counter()
-    ok = []
-    for i, p in enumerate(plans):
-        bad = [f for f in p.chosen if f.emb is None]
-        if bad:
-            results[i] = InputError("jpeg", bad[0].error or "frame could not be encoded")
-        else:
-            ok.append(i)
-    actions: Any = None
-    if ok:
-        frame_emb = np.stack([np.stack([f.emb for f in plans[i].chosen]) for i in ok])
-        audio_emb = None
-        if policy.uses_audio:
-            audio_emb = np.concatenate([plans[i].audio_emb for i in ok])  # type: ignore[misc]
-        step = max(1, int(max_rows)) if max_rows else len(ok)
-        actions = np.concatenate(
-            [
-                policy.head(
-                    frame_emb[lo : lo + step],
-                    None if audio_emb is None else audio_emb[lo : lo + step],
-                )
-                for lo in range(0, len(ok), step)
-            ]
-        )
-    t3 = time.perf_counter()
-    ms = {"audio_ms": (t1 - t0) * 1e3, "vision_ms": (t2 - t1) * 1e3, "head_ms": (t3 - t2) * 1e3}
-    for j, i in enumerate(ok):
-        results[i] = plans[i].session.finish_chunk(plans[i], actions[j], ms)
+    ready = [i for i, p in enumerate(plans) if all(f.emb is not None for f in p.unique)]
+    rest = [i for i in range(len(plans)) if i not in set(ready)]
+    for group in (ready, rest):
+        if not group:
+            continue
+        todo = [(plans[i].session, plans[i].mine) for i in group if plans[i].mine]
+        if todo:
+            encode_frames(todo, metrics=metrics, max_rows=max_rows, in_chunk=True)
+        for i in group:
+            for f in plans[i].unique:
+                f.done.wait()
+        t3 = time.perf_counter()
+        ok = []
+        for i in group:
+            bad = [f for f in plans[i].chosen if f.emb is None]
+            if bad:
+                results[i] = InputError("jpeg", bad[0].error or "frame could not be encoded")
+            else:
+                ok.append(i)
+        actions = _head(policy, [plans[i] for i in ok], max_rows)
+        t4 = time.perf_counter()
+        ms = {"audio_ms": (t1 - t0) * 1e3, "vision_ms": (t3 - t2) * 1e3, "head_ms": (t4 - t3) * 1e3}
+        for j, i in enumerate(ok):
+            results[i] = plans[i].session.finish_chunk(plans[i], actions[j], ms)
+        if deliver is not None and group is ready and rest:
+            for i in group:
+                deliver(i, results[i])
+        t2 = time.perf_counter()  # the second group's vision time starts here
     return results
 
 
-def _chunk_batch(metrics: Any, max_rows: int, items: list[tuple[StreamSession, float]]) -> list:
+def _head(policy: Any, plans: Sequence[ChunkPlan], max_rows: int | None) -> Any:
+    """The fusion head for planned chunks whose frame embeddings are all there, batched."""
+    if not plans:
+        return []
+    frame_emb = np.stack([np.stack([f.emb for f in p.chosen]) for p in plans])
+    audio_emb = None
+    if policy.uses_audio:
+        audio_emb = np.concatenate([p.audio_emb for p in plans])  # type: ignore[misc]
+    step = max(1, int(max_rows)) if max_rows else len(plans)
+    return np.concatenate(
+        [
+            policy.head(
+                frame_emb[lo : lo + step], None if audio_emb is None else audio_emb[lo : lo + step]
+            )
+            for lo in range(0, len(plans), step)
+        ]
+    )
+
+
+def _chunk_batch(
+    metrics: Any,
+    max_rows: int,
+    items: list[tuple[StreamSession, float]],
+    deliver: Callable[[int, Any], None] | None = None,
+) -> list:
     """A pool batch of ``(session, observation_time)``: plan each, then compute them together."""
     out: list[Any] = [None] * len(items)
     plans, where = [], []
@@ -205,12 +254,19 @@ def _chunk_batch(metrics: Any, max_rows: int, items: list[tuple[StreamSession, f
             where.append(i)
         except Exception as exc:  # one session's bad state fails its own chunk only
             out[i] = exc
-    for i, r in zip(where, compute_chunks(plans, metrics=metrics, max_rows=max_rows), strict=True):
+    early = None if deliver is None else (lambda j, r: deliver(where[j], r))
+    done = compute_chunks(plans, metrics=metrics, max_rows=max_rows, deliver=early)
+    for i, r in zip(where, done, strict=True):
         out[i] = r
     return out
 
 
-def _frames_batch(metrics: Any, max_rows: int, items: list[tuple[StreamSession, int]]) -> list:
+def _frames_batch(
+    metrics: Any,
+    max_rows: int,
+    items: list[tuple[StreamSession, int]],
+    deliver: Callable[[int, Any], None] | None = None,
+) -> list:
     """A pool batch of ``(session, limit)``: each session's newest needed frames, one call."""
     groups = [(s, s.take_pending(limit)) for s, limit in items]
     return encode_frames(groups, metrics=metrics, max_rows=max_rows)

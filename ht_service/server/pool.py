@@ -47,11 +47,13 @@ class PoolResult:
 
 @dataclass(eq=False)
 class BatchSpec:
-    """How items of one kind are batched: ``fn(items)`` returns one value per item, in order
-    (an exception instance fails only its own item; raising fails them all)."""
+    """How items of one kind are batched: ``fn(items, deliver)`` returns one value per item, in
+    order (an exception instance fails only its own item; raising fails them all); it may hand
+    an item's value over early with ``deliver(i, value)`` (its requester need not wait for the
+    rest of the batch), and that item's place in the returned list is then ignored."""
 
     name: str  # the queue and the metrics label: "chunk" or "frames"
-    fn: Callable[[list[Any]], list[Any]]
+    fn: Callable[[list[Any], Callable[[int, Any], None]], list[Any]]
     max_items: int = 8
     wait_s: float = 0.0
     contributors: Callable[[], int] = lambda: 1  # how many callers could add an item now
@@ -258,11 +260,24 @@ class InferencePool:
         start = time.perf_counter()
         values: list[Any] = []
         error: BaseException | None = None
+        delivered: set[int] = set()
+
+        def hand_over(e: _Item, v: Any, compute_s: float) -> None:
+            exc = v if isinstance(v, BaseException) else None
+            out = None if exc is not None else (v, start - e.submitted, compute_s, len(live))
+            with contextlib.suppress(RuntimeError):  # loop closed at shutdown
+                e.loop.call_soon_threadsafe(_settle, e.fut, out, exc)
+
+        def deliver(i: int, v: Any) -> None:
+            if i not in delivered:
+                delivered.add(i)
+                hand_over(live[i], v, time.perf_counter() - start)
+
         try:
             if live:
                 if self.debug_delay_s > 0:
                     time.sleep(self.debug_delay_s)
-                values = list(spec.fn([e.value for e in live]))
+                values = list(spec.fn([e.value for e in live], deliver))
                 if len(values) != len(live):
                     raise RuntimeError(f"batch {spec.name}: {len(values)} results for {len(live)}")
         except BaseException as exc:
@@ -274,11 +289,8 @@ class InferencePool:
         if live:
             self.metrics.batch_size.labels(kind=spec.name).observe(len(live))
         for i, e in enumerate(live):
-            v = values[i] if error is None else error
-            exc = v if isinstance(v, BaseException) else None
-            out = None if exc is not None else (v, start - e.submitted, compute_s, len(live))
-            with contextlib.suppress(RuntimeError):  # loop closed at shutdown
-                e.loop.call_soon_threadsafe(_settle, e.fut, out, exc)
+            if i not in delivered:
+                hand_over(e, values[i] if error is None else error, compute_s)
 
     def shutdown(self) -> None:
         with self._cv:

@@ -151,6 +151,7 @@ class StreamSession:
         self.last_frame_time: float | None = None
         self.metrics = metrics
         self.frame_skip = bool(frame_skip)
+        self._closed = False
         self._requests: collections.deque[float] = collections.deque(maxlen=REQUEST_HISTORY)
         # [observation time, frames at or before it that arrived after the chunk was planned,
         # final]: see _lags
@@ -230,12 +231,12 @@ class StreamSession:
                 self.metrics.frames_skipped_total.inc(n)
 
     def close(self) -> dict[str, Any]:
-        """The session ends: frames still unencoded count as skipped; returns :meth:`stats`."""
+        """The session ends: no background encode takes its frames any more, and those never
+        claimed count as skipped (a chunk still in a worker may yet encode one of them: it
+        finishes as it began); returns :meth:`stats`."""
         with self._lock:
+            self._closed = True
             left = sum(1 for f in self.frames if not f.claimed)
-            for f in self.frames:
-                f.claimed = True  # nothing encodes them any more
-                f.raw = None
         self._count_skipped(left)
         return self.stats()
 
@@ -440,8 +441,8 @@ class StreamSession:
                 rgb = decode_image(f.raw, self.max_pixels, "jpeg")
                 images.append(self.policy.preprocess_frames([rgb])[0])
                 ok.append(f)
-            except (InputError, ValueError) as exc:
-                f.error = str(exc)
+            except Exception as exc:  # a frame that fails is refused by its chunk, alone
+                f.error = str(exc) if isinstance(exc, (InputError, ValueError)) else repr(exc)
                 f.raw = None
                 f.done.set()
         return ok, images
@@ -450,6 +451,8 @@ class StreamSession:
         """Claim the newest frames not claimed yet that a coming chunk can select (at most
         ``limit``): the newest is what the next chunk needs first."""
         with self._lock:
+            if self._closed:
+                return []
             frames = list(self.frames)
             needed = self._needed(frames)
             todo = [
