@@ -71,7 +71,7 @@ def _add_rig_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--robot", choices=("panda", "fr3"), default=None,
         help="arm model for the joint position and velocity limits (IK, margins, speeds): "
-        "default fr3 for --arm franka, panda for the simulator and the kinematic arm",
+        "default fr3 for --arm franka and the simulator (an FR3), panda for the kinematic arm",
     )  # fmt: skip
     p.add_argument("--task", default="spatula", help="simulated task (--arm sim), or a label")
     p.add_argument("--setting", default="train", help="visual setting (sim) or a label")
@@ -171,8 +171,8 @@ def build_rig(args: argparse.Namespace) -> Rig:
     """Arm, sensors and the clock they share (simulated time for the simulator)."""
     robot = getattr(args, "robot", None)
     if args.arm == "sim":
-        if robot not in (None, "panda"):
-            raise ValueError("--arm sim simulates a Panda: --robot must be panda")
+        if robot not in (None, "fr3"):
+            raise ValueError("--arm sim simulates an FR3: --robot must be fr3")
         from client.sim.tasks import make_task
 
         task = make_task(args.task, realtime=args.realtime)

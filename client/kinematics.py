@@ -1,9 +1,9 @@
 """Franka Panda kinematics on the modified-DH model (numpy only).
 
 One table serves every part that needs the arm's geometry: the IK that turns delta end-effector
-actions into joint targets, the safety layer, and the MuJoCo Panda the simulator builds
-(`client.sim` reads `PANDA_DH`, `JOINT_LOWER`, `JOINT_UPPER`). Numbers are libfranka's
-(libfranka's documentation; docs/client.md has the sources).
+actions into joint targets and the safety layer, for the Panda and the FR3 alike (the simulator's
+FR3 model, franky-sim's fr3.xml, places its joints exactly as this table: tests/test_sim_fr3.py).
+Numbers are libfranka's (libfranka's documentation; docs/client.md has the sources).
 
 Convention (Craig's modified DH): the transform from frame i-1 to frame i is
 ``Rx(alpha_{i-1}) Tx(a_{i-1}) Rz(theta_i) Tz(d_i)``, and each row of `PANDA_DH` holds

@@ -1,6 +1,6 @@
-"""The MuJoCo simulator: the Panda built from the DH table, the servo, the tasks, the expert,
-the synthesised audio and the camera. Small render sizes and no camera where it is not needed,
-so the whole file runs in well under a minute on two cores."""
+"""The MuJoCo simulator: the FR3 (its model: tests/test_sim_fr3.py), the servo, the tasks, the
+expert, the synthesised audio and the camera. Small render sizes and no camera where it is not
+needed."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")  # before MuJoCo is first imported
 mujoco = pytest.importorskip("mujoco")
 
 from client.interfaces import ArmTarget  # noqa: E402
-from client.kinematics import JOINT_LOWER, JOINT_UPPER, Q_NOMINAL, fk  # noqa: E402
+from client.kinematics import FR3, Q_NOMINAL, fk  # noqa: E402
 from client.safety import SafetyConfig  # noqa: E402
 from client.sim.audio import AudioModel, band_energy, decode_counts  # noqa: E402
 from client.sim.expert import make_expert  # noqa: E402
@@ -43,7 +43,7 @@ def test_flange_and_tool_pose_equal_dh_fk_for_random_q(spatula):
     sim = spatula.sim
     rng = np.random.default_rng(7)
     for _ in range(20):
-        q = rng.uniform(JOINT_LOWER, JOINT_UPPER)
+        q = rng.uniform(FR3.joint_lower, FR3.joint_upper)
         sim.set_arm(q)
         np.testing.assert_allclose(sim.flange_pose(), fk(q), atol=1e-9)
         np.testing.assert_allclose(spatula.arm.state().ee_pose, fk(q, spatula.arm.tool), atol=1e-9)
@@ -244,7 +244,7 @@ def test_camera_frames_are_jpeg_at_30_hz_with_the_render_size():
 
 def test_q_nominal_is_reachable_start(spoon):
     spoon.reset(0)
-    assert np.all(spoon.arm.state().q > JOINT_LOWER) and np.all(spoon.arm.state().q < JOINT_UPPER)
+    assert FR3.within_limits(spoon.arm.state().q)
     assert Q_NOMINAL.shape == (7,)
 
 

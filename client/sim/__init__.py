@@ -1,5 +1,5 @@
-"""The MuJoCo simulator behind the client's interfaces: a Panda built from the DH table,
-two contact-rich tasks with hidden geometry, synthesised contact audio, a rendered camera,
+"""The MuJoCo simulator behind the client's interfaces: franky-sim's FR3 model with its hand,
+contact-rich tasks with hidden geometry, synthesised contact audio, a rendered camera,
 scripted experts. Submodules import MuJoCo; this package itself stays light (the `ht` command
 imports `client.sim.cli` to register its subcommands)."""
 

@@ -8,13 +8,18 @@ import time
 import numpy as np
 
 from client.interfaces import Arm, ArmState, ArmTarget, Clock, SensorPacket, SensorSource
+from client.kinematics import FR3
 from client.sim.sim import Simulation
 
 
 class SimArm(Arm):
-    """The simulated Panda: executes `ArmTarget.q` (joint targets) reached over the target's
-    duration by the joint servo. `tool` is the flange -> tool-point transform the reported
-    `ee_pose` includes (pass it to `client.kinematics.ik(..., tool=arm.tool)`)."""
+    """The simulated Franka Research 3 (client.sim.mjcf): executes `ArmTarget.q` (joint targets)
+    reached over the target's duration by the joint servo. `tool` is the flange -> tool-point
+    transform the reported `ee_pose` includes (pass it to
+    `client.kinematics.ik(..., tool=arm.tool)`); `robot` is the FR3's joint limits, which IK and
+    the safety layer read."""
+
+    robot = FR3
 
     def __init__(self, sim: Simulation, control_rate_hz: float = 30.0) -> None:
         if control_rate_hz <= 0:

@@ -1,6 +1,7 @@
 """Contact-force check on the simulated arm: scripted policies that keep pressing into the
 spatula task's pan floor or slide into its wall, run through the safety layer, measured by the
-TRUE MuJoCo contact force of every 2 ms physics step (not the arm's filtered estimate), with the
+TRUE MuJoCo contact force of every 2 ms physics step (not the arm's filtered estimate; the tool's
+contacts plus any of the links', hand's and fingers' with the world), with the
 contact limits on and off. `tests/test_contact_safety.py` asserts on it; run it for the figures:
 
     python -m client.sim.contact_check          # a table (add --json)
@@ -43,7 +44,7 @@ def drive(policy: Policy, config=None, steps: int = 120, seed: int = 0) -> dict:
     task = make_task("spatula", render_size=None)
     task.reset(seed)
     forces: list[float] = []
-    task.sim.step_hooks.append(lambda sim: forces.append(sim.tool_force_n))
+    task.sim.step_hooks.append(lambda sim: forces.append(sim.tool_force_n + sim.robot_force_n))
     layer = SafetyLayer(task.arm, task.clock, config, tool=task.arm.tool)
     dt = 1.0 / task.arm.control_rate_hz
     first_contact = None
@@ -62,7 +63,7 @@ def drive(policy: Policy, config=None, steps: int = 120, seed: int = 0) -> dict:
             "peak_n": round(float(f.max()), 1),
             "settled_peak_n": round(float(settled.max()), 1),
             "settled_p95_n": round(float(np.quantile(settled, 0.95)), 1),
-            "final_n": round(float(task.sim.tool_force_n), 1),
+            "final_n": round(float(forces[-1]), 1),
             "interventions": dict(layer.interventions),
         }
     finally:

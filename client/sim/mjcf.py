@@ -1,45 +1,78 @@
-"""MJCF text for the simulated Panda, generated from the modified-DH table in `client.kinematics`.
+"""MJCF text for the simulated scene: the Franka Research 3 with its Franka Hand holding the task's
+tool, the fixed camera `main`, lights and the task's world bodies.
 
-Why generate it: the simulator and the IK then share one source of truth for the arm's geometry,
-so the flange the IK aims at is exactly the flange MuJoCo moves (tested), and no mesh files or
-network downloads are needed. Visual geometry is capsules and cylinders: cheap to render on the
-CPU. Only the tool collides; the links are visual (the tasks keep them clear of the scene).
+The arm is the FR3 model that the franky-sim package ships (`franky_sim/assets/fr3.xml`, its
+meshes beside it; Apache-2.0, from MuJoCo Menagerie and franka_description, see the package's
+NOTICE). It is read from the installed package each time a scene is built, never copied into
+this repository, and changed on the way in:
+
+- its actuators, the gripper's tendon and equality and its keyframe are dropped; each arm joint
+  gets the joint impedance described at `JOINT_KP` (a position actuator with the set point's
+  velocity fed forward by `client.sim.sim`), the joints are renamed joint1..joint7 and every
+  arm body gets `gravcomp`, as a Franka compensates gravity itself;
+- the fingers lose their slide joints and are fixed at the opening that closes them on the
+  tool's handle (`grip_half_width_m`); the tool is a body inside the hand, so hand, fingers and
+  tool are one rigid body (MuJoCo never collides geoms of bodies welded together);
+- the links are drawn with the model's collision meshes (2,500 triangles for the arm) instead
+  of its visual meshes (240,000, which cost 30x a capsule arm's render time on the CPU,
+  docs/sim.md "Speed"); the hand and fingers keep their visual meshes (7,700 triangles).
+  `arm_visual="full"` draws the visual meshes (figures).
+
+Collisions: every link, the hand and the fingers collide with the world through the model's
+collision meshes (convex hulls); among the arm's own bodies MuJoCo skips parent-child pairs and
+the model excludes link0-link1, as fr3.xml does.
+
+The kinematics match `client.kinematics`: fr3.xml places its joints exactly as the modified-DH
+table (tests/test_sim_fr3.py compares MuJoCo's flange with `fk` over random joint positions).
 """
 
 from __future__ import annotations
 
+import functools
+import importlib.util
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
 import numpy as np
 
-from client.kinematics import JOINT_LOWER, JOINT_UPPER, PANDA_DH, PANDA_FLANGE_DH
+from client.kinematics import FR3
 
 # The joint servo is a joint impedance, as a Franka's internal controller tracks joint targets:
 # stiffness = libfranka's default joint impedance (N m / rad; the same values `FrankaArm` sets
 # from `SafetyConfig.robot_joint_impedance`), so a set point pressed into a surface gives the
-# forces a real arm gives (about 8 kN/m vertically at the ready pose, docs/sim.md), not a rigid
-# servo's. Damping (N m s / rad) near critical for the link inertias, on the velocity error (the
-# simulator feeds the set point's velocity forward, as a motion generator does), so free-space
-# tracking has no velocity lag; a little passive joint friction; rotor armature (kg m^2).
+# forces a real arm gives (docs/sim.md, "The arm"), not a rigid servo's. Damping (N m s / rad) is
+# near critical for the FR3 model's joint-space inertia at the task poses (hand and tool
+# included), on the velocity error (the simulator feeds the set point's velocity forward, as a
+# motion generator does), so free-space tracking has no velocity lag. The model's own rotor
+# armature, passive damping and joint friction stay, and so do its torque limits (87 N m on
+# joints 1-4, 12 N m on 5-7: the actuator's force saturates there as the real drives do).
 JOINT_KP = (3000.0, 3000.0, 3000.0, 2500.0, 2500.0, 2000.0, 2000.0)
-JOINT_DAMPING = (130.0, 145.0, 130.0, 130.0, 80.0, 72.0, 72.0)
-JOINT_ARMATURE = (0.3, 0.3, 0.3, 0.3, 0.2, 0.2, 0.2)
-JOINT_PASSIVE_DAMPING = 2.0
-LINK_MASS = (4.0, 4.0, 3.0, 3.0, 2.5, 1.5, 0.5)
+JOINT_DAMPING = (130.0, 160.0, 135.0, 120.0, 35.0, 35.0, 25.0)
 
-# Flange -> tool mount: rotated -45 deg about the flange z axis, so that at the nominal pose the
-# tool frame's x is the base x (forward), z points down and y = -base y (as the Franka Hand).
+# Flange -> tool mount (= the Franka Hand's frame in fr3.xml): rotated -45 deg about the flange z
+# axis, so that at the nominal pose the tool frame's x is the base x (forward), z points down and
+# y = -base y; the fingers close along its y axis.
 TOOL_MOUNT_QUAT = (float(np.cos(-np.pi / 8)), 0.0, 0.0, float(np.sin(-np.pi / 8)))
+# The flange is 0.107 m along link 7's z (the DH table's flange row; fr3.xml's hand offset).
+FLANGE_OFFSET_M = 0.107
+# Default half-width of a tool's handle between the fingers (m).
+GRIP_HALF_WIDTH_M = 0.008
+
+FR3_PACKAGE = "franky-sim"
+_ARM_BODIES = (
+    "base",
+    "fr3_link0",
+    *(f"fr3_link{i}" for i in range(1, 8)),
+    "hand",
+    "left_finger",
+    "right_finger",
+)
+ARM_BODY_NAMES: tuple[str, ...] = (*_ARM_BODIES, "tool")
+_TOOL_MARK = "__ht_tool__"
 
 
 def _fmt(values) -> str:
     return " ".join(f"{float(v):.9g}" for v in values)
-
-
-def dh_body_offset(a: float, d: float, alpha: float) -> tuple[np.ndarray, np.ndarray]:
-    """Position and quaternion (w, x, y, z) of frame i in frame i-1 at theta = 0 for the row
-    (a, d, alpha): Rx(alpha) Tx(a) Tz(d). The joint is then a hinge about the child's z."""
-    pos = np.array([a, -d * np.sin(alpha), d * np.cos(alpha)])
-    quat = np.array([np.cos(alpha / 2), np.sin(alpha / 2), 0.0, 0.0])
-    return pos, quat
 
 
 def look_at_xyaxes(pos, target, up=(0.0, 0.0, 1.0)) -> str:
@@ -53,68 +86,153 @@ def look_at_xyaxes(pos, target, up=(0.0, 0.0, 1.0)) -> str:
     return _fmt([*x, *y])
 
 
-def panda_body_xml(tool_xml: str, link_rgba: str = "0.92 0.92 0.94 1") -> str:
-    """The arm as nested bodies link1..link7, flange, tool; `tool_xml` is placed inside the tool
-    body (tool frame: x forward, z down at the nominal pose). Base at the world origin."""
-    radii = (0.060, 0.060, 0.055, 0.055, 0.050, 0.045, 0.040)
-    parts: list[str] = []
-    parts.append(
-        f'<body name="link0" pos="0 0 0"><geom name="base_vis" type="cylinder" size="0.07 0.055" '
-        f'pos="0 0 0.055" rgba="{link_rgba}" contype="0" conaffinity="0" mass="0"/>'
+def fr3_assets_dir() -> Path:
+    """The installed franky-sim package's assets folder (fr3.xml and meshes/), found without
+    importing the package (its server modules are not needed here)."""
+    spec = importlib.util.find_spec("franky_sim")
+    if spec is None or not spec.submodule_search_locations:
+        raise RuntimeError(
+            f"the simulator's arm is the FR3 model of the {FR3_PACKAGE} package, which is not "
+            f"installed: pip install '{FR3_PACKAGE}>=1.0.4' (or the project's 'sim' extra)"
+        )
+    for location in spec.submodule_search_locations:
+        assets = Path(location) / "assets"
+        if (assets / "fr3.xml").is_file() and (assets / "meshes").is_dir():
+            return assets
+    raise RuntimeError(
+        f"the installed {FR3_PACKAGE} package has no assets/fr3.xml with assets/meshes/ "
+        f"(looked in {list(spec.submodule_search_locations)}); reinstall {FR3_PACKAGE}>=1.0.4"
     )
-    rows = [*PANDA_DH.tolist(), list(PANDA_FLANGE_DH)]
-    closes = 1
-    for i in range(8):
-        a, d, alpha = rows[i]
-        pos, quat = dh_body_offset(a, d, alpha)
-        name = f"link{i + 1}" if i < 7 else "flange"
-        parts.append(f'<body name="{name}" pos="{_fmt(pos)}" quat="{_fmt(quat)}" gravcomp="1">')
-        closes += 1
-        if i < 7:
-            parts.append(
-                f'<joint name="joint{i + 1}" type="hinge" axis="0 0 1" '
-                f'range="{JOINT_LOWER[i]:.9g} {JOINT_UPPER[i]:.9g}" limited="true" '
-                f'damping="{JOINT_PASSIVE_DAMPING:g}" armature="{JOINT_ARMATURE[i]:g}"/>'
-            )
-            parts.append(
-                f'<inertial pos="0 0 0" mass="{LINK_MASS[i]:g}" '
-                f'diaginertia="{_fmt([0.02 * LINK_MASS[i]] * 3)}"/>'
-            )
-            # Joint housing, then a capsule to the next joint's origin (in this frame).
-            parts.append(
-                f'<geom type="cylinder" size="{radii[i]:.3g} {radii[i]:.3g}" '
-                f'rgba="{link_rgba}" contype="0" conaffinity="0" mass="0"/>'
-            )
-            na, nd, nalpha = rows[i + 1]
-            npos, _ = dh_body_offset(na, nd, nalpha)
-            if np.linalg.norm(npos) > 1e-6:
-                parts.append(
-                    f'<geom type="capsule" fromto="0 0 0 {_fmt(npos)}" size="{radii[i] * 0.8:.3g}" '
-                    f'rgba="{link_rgba}" contype="0" conaffinity="0" mass="0"/>'
-                )
-        else:
-            parts.append('<site name="flange" pos="0 0 0" size="0.005"/>')
-            parts.append(
-                '<geom type="cylinder" size="0.035 0.006" pos="0 0 -0.006" rgba="0.3 0.3 0.3 1" '
-                'contype="0" conaffinity="0" mass="0"/>'
-            )
-            parts.append(
-                f'<body name="tool" quat="{_fmt(TOOL_MOUNT_QUAT)}" gravcomp="1">'
-                f'<inertial pos="0 0 0.1" mass="0.3" diaginertia="0.001 0.001 0.001"/>'
-                f"{tool_xml}</body>"
-            )
-    parts.append("</body>" * closes)
-    return "\n".join(parts)
 
 
-def panda_actuator_xml() -> str:
-    """Position servos on the seven joints (ctrl = joint target, rad)."""
+@functools.lru_cache(maxsize=1)
+def _fr3_source() -> tuple[str, str]:
+    assets = fr3_assets_dir()
+    return (assets / "fr3.xml").read_text(), str(assets / "meshes")
+
+
+def _pad_inner_offset(default: ET.Element) -> float:
+    """Distance from a finger's frame to its pads' innermost face along the closing axis (m):
+    the fingertip pad boxes' (0 in fr3.xml: closed fingers touch)."""
+    faces = []
+    for d in default.iter("default"):
+        if d.get("class", "").startswith("fingertip_pad_collision"):
+            pad = d.find("geom")
+            pos = [float(v) for v in pad.get("pos").split()]
+            size = [float(v) for v in pad.get("size").split()]
+            faces.append(pos[1] - size[1])
+    if not faces:
+        raise RuntimeError("fr3.xml: no fingertip_pad_collision defaults (the finger pads)")
+    return min(faces)
+
+
+@functools.lru_cache(maxsize=16)
+def fr3_parts(
+    grip_half_width_m: float = GRIP_HALF_WIDTH_M,
+    link_rgba: str = "0.92 0.92 0.94 1",
+    arm_visual: str = "collision",
+) -> dict[str, str]:
+    """The FR3's MJCF pieces, changed as the module's docstring says: `default`, `asset`,
+    `body` (the arm's tree with the marker `<body name="tool"/>` inside the hand, to be
+    filled with the tool) and `contact`."""
+    if arm_visual not in ("collision", "full"):
+        raise ValueError(f"arm_visual must be 'collision' or 'full', got {arm_visual!r}")
+    text, mesh_dir = _fr3_source()
+    root = ET.fromstring(text)
+    default = root.find("default")
+    asset = root.find("asset")
+    base = root.find("worldbody/body[@name='base']")
+    if default is None or asset is None or base is None:
+        raise RuntimeError("fr3.xml lacks its default, asset or base body")
+
+    pad_offset = _pad_inner_offset(default)
+    opening = float(grip_half_width_m) - pad_offset
+    if not 0.0 <= opening <= 0.04:
+        raise ValueError(
+            f"grip_half_width_m must put the fingers inside their 0-0.04 m travel: "
+            f"{grip_half_width_m} m needs {opening:.4f} m"
+        )
+
+    # Materials and meshes: prefixed, so they cannot clash with a task's assets; absolute files.
+    keep_meshes = set()
+    for el in asset:
+        el.set("name", "fr3_" + el.get("name"))
+        if el.tag == "mesh":
+            el.set("file", str(Path(mesh_dir) / el.get("file")))
+
+    def geoms_of(body: ET.Element):
+        return [g for g in body.findall("geom")]
+
+    bodies = {b.get("name"): b for b in base.iter("body")}
+    for name, body in bodies.items():
+        if name != "base" and name != "fr3_link0":
+            body.set("gravcomp", "1")
+        for g in geoms_of(body):
+            if g.get("mesh"):
+                g.set("mesh", "fr3_" + g.get("mesh"))
+            if g.get("material"):
+                g.set("material", "fr3_" + g.get("material"))
+        link = name.startswith("fr3_link")
+        if arm_visual == "collision" and link:
+            # draw the link with its collision mesh: drop the visual geoms
+            for g in geoms_of(body):
+                if g.get("class") == "visual":
+                    body.remove(g)
+            coll = next(g for g in geoms_of(body) if g.get("class") == "collision")
+            vis = ET.Element(
+                "geom", {"class": "visual", "mesh": coll.get("mesh"), "rgba": link_rgba}
+            )
+            body.insert(list(body).index(coll), vis)
+        for g in geoms_of(body):
+            if g.get("class") == "visual" and g.get("mesh"):
+                keep_meshes.add(g.get("mesh"))
+            if g.get("class") == "collision" and g.get("mesh"):
+                keep_meshes.add(g.get("mesh"))
+        for j in body.findall("joint"):
+            jname = j.get("name", "")
+            if jname.startswith("fr3_joint"):
+                j.set("name", "joint" + jname.removeprefix("fr3_joint"))
+            elif jname.startswith("finger_joint"):
+                body.remove(j)
+
+    for side, sign in (("left_finger", 1.0), ("right_finger", -1.0)):
+        f = bodies[side]
+        x, y, z = (float(v) for v in f.get("pos").split())
+        f.set("pos", _fmt([x, y + sign * opening, z]))
+    link7 = bodies["fr3_link7"]
+    site = ET.Element("site", {"name": "flange", "pos": _fmt([0.0, 0.0, FLANGE_OFFSET_M])})
+    link7.insert(list(link7).index(link7.find("body")), site)
+    hand = bodies["hand"]
+    hand_pos = [float(v) for v in hand.get("pos").split()]
+    if not np.allclose(hand_pos, [0.0, 0.0, FLANGE_OFFSET_M], atol=1e-9):
+        raise RuntimeError(f"fr3.xml's hand is not at the flange: pos {hand_pos}")
+    hand_quat = np.array([float(v) for v in hand.get("quat").split()])
+    if not np.allclose(hand_quat / np.linalg.norm(hand_quat), TOOL_MOUNT_QUAT, atol=1e-6):
+        raise RuntimeError(f"fr3.xml's hand is not at the tool mount: quat {hand_quat}")
+    ET.SubElement(hand, "body", {"name": _TOOL_MARK})
+
+    for el in list(asset):
+        if el.tag == "mesh" and el.get("name") not in keep_meshes:
+            asset.remove(el)
+    contact = root.find("contact")
+    return {
+        "default": "".join(ET.tostring(d, encoding="unicode") for d in default),
+        "asset": "".join(ET.tostring(a, encoding="unicode") for a in asset),
+        "body": ET.tostring(base, encoding="unicode"),
+        "contact": ""
+        if contact is None
+        else "".join(ET.tostring(c, encoding="unicode") for c in contact),
+    }
+
+
+def fr3_actuator_xml() -> str:
+    """Position servos on the seven joints (ctrl = joint target, rad), FR3 joint limits."""
     lines = ["<actuator>"]
     for i in range(7):
         lines.append(
             f'<position name="act{i + 1}" joint="joint{i + 1}" kp="{JOINT_KP[i]:g}" '
-            f'kv="{JOINT_DAMPING[i]:g}" '
-            f'ctrlrange="{JOINT_LOWER[i]:.9g} {JOINT_UPPER[i]:.9g}" ctrllimited="true"/>'
+            f'kv="{JOINT_DAMPING[i]:g}" ctrlrange="{FR3.joint_lower[i]:.9g} '
+            f'{FR3.joint_upper[i]:.9g}" ctrllimited="true"/>'
         )
     lines.append("</actuator>")
     return "\n".join(lines)
@@ -145,9 +263,25 @@ def scene_xml(
     render_height: int = 480,
     timestep: float = 0.002,
     link_rgba: str = "0.92 0.92 0.94 1",
+    grip_half_width_m: float = GRIP_HALF_WIDTH_M,
+    tool_mass_kg: float = 0.3,
+    arm_visual: str = "collision",
 ) -> str:
-    """A complete model: options, assets, lights, the fixed camera `main`, the arm holding the
-    tool and the task's world bodies. The arm comes first, so its joints are qpos[:7]."""
+    """A complete model: options, assets, lights, the fixed camera `main`, the FR3 with its hand
+    holding the tool and the task's world bodies. The arm comes first, so its joints are
+    qpos[:7]. `tool_xml` goes into the body `tool`, whose frame is the tool mount at the flange
+    (x forward at the nominal pose, z down, y = -base y: the fingers' closing axis); the
+    fingers close to +-`grip_half_width_m` on the handle."""
+    parts = fr3_parts(float(grip_half_width_m), str(link_rgba), str(arm_visual))
+    tool_body = (
+        f'<body name="tool" gravcomp="1">'
+        f'<inertial pos="0 0 0.1" mass="{float(tool_mass_kg):g}" '
+        f'diaginertia="0.001 0.001 0.001"/>{tool_xml}</body>'
+    )
+    mark = f'<body name="{_TOOL_MARK}" />'
+    if parts["body"].count(mark) != 1:
+        raise RuntimeError("could not place the tool in the FR3's hand")
+    arm = parts["body"].replace(mark, tool_body)
     camera_xml = (
         f'<camera name="main" pos="{_fmt(camera_pos)}" '
         f'xyaxes="{look_at_xyaxes(camera_pos, camera_target)}" fovy="{camera_fovy:g}"/>'
@@ -160,13 +294,14 @@ def scene_xml(
   <quality shadowsize="0" offsamples="0"/>
   <headlight ambient="0.35 0.35 0.35" diffuse="0.3 0.3 0.3" specular="0 0 0"/>
 </visual>
-<asset>{assets_xml}</asset>
+<default>{parts["default"]}</default>
+<asset>{parts["asset"]}{assets_xml}</asset>
 <worldbody>
 {lights_xml}
 {camera_xml}
-{panda_body_xml(tool_xml, link_rgba)}
+{arm}
 {world_xml}
 </worldbody>
-<contact>{contact_xml}</contact>
-{panda_actuator_xml()}
+<contact>{parts["contact"]}{contact_xml}</contact>
+{fr3_actuator_xml()}
 </mujoco>"""

@@ -58,6 +58,15 @@ class ToolContact:
     slip_speed_mps: float
 
 
+@dataclass(frozen=True)
+class RobotContact:
+    """One contact of a link, the hand or a finger with the world in the current step."""
+
+    robot_body: str
+    other_geom: str
+    normal_force_n: float
+
+
 class Simulation:
     """MuJoCo model + data + setpoint interpolation + audio + camera on one simulated clock.
 
@@ -110,11 +119,19 @@ class Simulation:
                 ) from exc
         self._next_frame_index = 0
         self._camera_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, "main")
-        # Arm joints/actuators are the first seven; the tool is the body named "tool".
-        self._tool_body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "tool")
-        self._flange_site = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, "flange")
-        self._tool_geoms = {
-            g for g in range(self.model.ngeom) if self.model.geom_bodyid[g] == self._tool_body
+        # Arm joints/actuators are the first seven; the tool is the body named "tool"; the arm
+        # is the tree under the tool's root body (the FR3's base, client.sim.mjcf).
+        m = self.model
+        self._tool_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "tool")
+        self._flange_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "flange")
+        if self._tool_body < 0 or self._flange_site < 0:
+            raise ValueError("the model needs a body 'tool' and a site 'flange' (client.sim.mjcf)")
+        self._tool_geoms = {g for g in range(m.ngeom) if m.geom_bodyid[g] == self._tool_body}
+        root = int(m.body_rootid[self._tool_body])
+        self._robot_geoms = {
+            g
+            for g in range(m.ngeom)
+            if int(m.body_rootid[m.geom_bodyid[g]]) == root and g not in self._tool_geoms
         }
         for i in range(7):
             j = self.model.joint(f"joint{i + 1}")
@@ -135,8 +152,13 @@ class Simulation:
         self._prev_tcp = None
         self.tool_contacts: list[ToolContact] = []
         self.tool_force_n = 0.0
-        # The true contact wrench on the tool (base frame, about the tool point) and what a
-        # Franka-like estimator would report of it (low-passed, noisy): see `_contact_features`.
+        # Contacts of the links, hand and fingers with the world (not the tool's): they count in
+        # the wrench the arm reports (as on a Franka, whose estimate comes from joint torques),
+        # not in the tool's contacts, force and audio.
+        self.robot_contacts: list[RobotContact] = []
+        self.robot_force_n = 0.0
+        # The true external wrench at the tool point (base frame) and what a Franka-like
+        # estimator would report of it (low-passed, noisy): see `_contact_features`.
         self.tool_wrench = np.zeros(6)
         self.wrench_estimate = np.zeros(6)
         self._wrench_reported = np.zeros(6)
@@ -146,6 +168,7 @@ class Simulation:
         self._f6 = np.zeros(6)
         self._jacp = np.zeros((3, self.model.nv))
         self._jacp2 = np.zeros((3, self.model.nv))
+        self._jacr = np.zeros((3, self.model.nv))
 
     # -- state ------------------------------------------------------------------------------
     @property
@@ -162,8 +185,11 @@ class Simulation:
 
     @property
     def external_wrench(self) -> np.ndarray:
-        """The estimated external wrench at the tool point, base frame (what the environment
-        applies to the tool: force N, torque N m), as a Franka's O_F_ext_hat_K would report it."""
+        """The estimated external wrench at the tool point, base frame (force N, torque N m), as
+        a Franka's O_F_ext_hat_K would report it: the tool's contacts with the world, plus the
+        links', hand's and fingers' contacts mapped through the joint torques they cause
+        ((J^T)^+ J_c^T f, what an estimator from joint torques sees), low-passed and noisy.
+        Contacts within the arm (self-collision) are not in it."""
         return self._wrench_reported.copy()
 
     def flange_pose(self) -> np.ndarray:
@@ -286,18 +312,41 @@ class Simulation:
         tcp_speed /= self.dt
         self._prev_tcp = tcp.copy()
         contacts: list[ToolContact] = []
+        robot_contacts: list[RobotContact] = []
         total_f = 0.0
         slip_weighted = 0.0
         wrench = np.zeros(6)
+        tau_robot = None  # joint torques of the links' and hand's world contacts
+        arm = self._robot_geoms
         for i in range(d.ncon):
             con = d.contact[i]
             g1, g2 = int(con.geom1), int(con.geom2)
-            if g1 in self._tool_geoms and g2 not in self._tool_geoms:
+            if g1 in self._tool_geoms and g2 not in self._tool_geoms and g2 not in arm:
                 other = g2
-            elif g2 in self._tool_geoms and g1 not in self._tool_geoms:
+            elif g2 in self._tool_geoms and g1 not in self._tool_geoms and g1 not in arm:
                 other = g1
-            else:
+            elif (g1 in arm) != (g2 in arm) and not (
+                g1 in self._tool_geoms or g2 in self._tool_geoms
+            ):
+                # a link, the hand or a finger against the world: its joint torques J^T f
+                mine, other = (g1, g2) if g1 in arm else (g2, g1)
+                mj.mj_contactForce(m, d, i, self._f6)
+                f_world = con.frame.reshape(3, 3).T @ self._f6[:3]
+                if mine == g1:
+                    f_world = -f_world  # the force on the arm's geom
+                mj.mj_jac(m, d, self._jacp2, None, con.pos, int(m.geom_bodyid[mine]))
+                tau = self._jacp2[:, :7].T @ f_world
+                tau_robot = tau if tau_robot is None else tau_robot + tau
+                robot_contacts.append(
+                    RobotContact(
+                        mj.mj_id2name(m, mj.mjtObj.mjOBJ_BODY, int(m.geom_bodyid[mine])),
+                        mj.mj_id2name(m, mj.mjtObj.mjOBJ_GEOM, other) or f"geom{other}",
+                        max(float(self._f6[0]), 0.0),
+                    )
+                )
                 continue
+            else:
+                continue  # within the arm, or the world with itself
             mj.mj_contactForce(m, d, i, self._f6)
             fn = max(float(self._f6[0]), 0.0)
             point = con.pos
@@ -321,8 +370,16 @@ class Simulation:
             contacts.append(ToolContact(name, fn, slip))
             total_f += fn
             slip_weighted += fn * slip
+        if tau_robot is not None:
+            # What a joint-torque estimator makes of the links' contacts: the wrench at the
+            # tool point with the same joint torques, (J^T)^+ tau, as libfranka's O_F_ext_hat_K.
+            mj.mj_jac(m, d, self._jacp, self._jacr, tcp, self._tool_body)
+            jt = np.vstack([self._jacp[:, :7], self._jacr[:, :7]]).T
+            wrench = wrench + np.linalg.lstsq(jt, tau_robot, rcond=None)[0]
         self.tool_contacts = contacts
         self.tool_force_n = total_f
+        self.robot_contacts = robot_contacts
+        self.robot_force_n = float(sum(c.normal_force_n for c in robot_contacts))
         self.tool_wrench = wrench
         noise = self._wrench_rng.normal(0.0, 1.0, 6)
         noise[:3] *= WRENCH_NOISE_N
