@@ -3,7 +3,8 @@ real HAProxy run with the config `ht serve haproxy-config` generates, and the re
 client. Affinity (one robot's connections, WebSocket and HTTP, reach one replica; different
 robots spread over both), then the replica holding the session is SIGKILLed mid-stream and the
 client must get chunks from the other one within a bounded time, with every request it made
-answered (docs/serving.md, *Scale-out*)."""
+answered; then the other one hangs and HAProxy's health checks must close its session
+(docs/serving.md, *Scale-out*)."""
 
 from __future__ import annotations
 
@@ -297,14 +298,19 @@ def test_robot_affinity_and_failover_when_its_replica_is_killed(tmp_path, episod
         assert _haproxy_status(sock)[f"replica{ports.index(port_of[expected])}"] == "DOWN"
         assert _replica_of(http, base, robot) == survivor
 
-        # Both replicas gone for a while: the request pending then is older than a new session
-        # can rebuild, so it is failed (the robot asks afresh) rather than answered from a
-        # truncated window; a replica started again on the first port takes the robot.
+        # The survivor hangs (SIGSTOP: its sockets stay open, nothing answers): its health checks
+        # fail and HAProxy closes its sessions (on-marked-down shutdown-sessions). With both
+        # replicas gone for a while the request pending then is older than a new session can
+        # rebuild, so it is failed (the robot asks afresh) rather than answered from a truncated
+        # window; a replica started again on the first port takes the robot.
         n_before = len(robot_loop.answered)
-        os.kill(pid_of[survivor].pid, signal.SIGKILL)
-        down_at = time.monotonic()
-        robot_loop.run_until(lambda: not client.connected, 5, "the client to see the loss")
-        robot_loop.run_until(lambda: time.monotonic() > down_at + 1.0, 5, "an outage of 1 s")
+        os.kill(pid_of[survivor].pid, signal.SIGSTOP)
+        hung_at = time.monotonic()
+        robot_loop.run_until(lambda: not client.connected, 10, "HAProxy to drop the hung one")
+        hang_s = time.monotonic() - hung_at
+        print(f"hung replica: session closed by HAProxy after {hang_s:.2f} s")
+        assert hang_s < 5.0
+        assert _haproxy_status(sock)[f"replica{ports.index(port_of[survivor])}"] == "DOWN"
         dead_port = port_of[expected]
         procs[dead_port] = _start_replica(dead_port, tmp_path / "replica-restarted.log")
         robot_loop.run_until(
@@ -329,6 +335,8 @@ def test_robot_affinity_and_failover_when_its_replica_is_killed(tmp_path, episod
                 haproxy.wait(5)
         for proc in procs.values():
             if proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(proc.pid, signal.SIGCONT)  # the hung one, so it can take SIGTERM
                 proc.terminate()
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     proc.wait(10)
