@@ -27,6 +27,8 @@ def _ranges(task) -> dict[str, tuple[float, float]]:
             "pancake_dx": (-0.01, 0.01),
             "pancake_dy": (-0.015, 0.015),
         }
+    if task.name == "zipper":
+        return {"rail_z": task.rail_range}
     return {"depth": task.depth_range}
 
 
@@ -81,7 +83,7 @@ def _render(name: str, setting: str, hidden: dict, q: np.ndarray) -> np.ndarray:
         task.close()
 
 
-@pytest.mark.parametrize("name", ["spatula", "spoon"])
+@pytest.mark.parametrize("name", ["spatula", "spoon", "zipper"])
 def test_test_setting_image_does_not_depend_on_occluded_parameters(name):
     from client.sim.tasks import make_task
 
@@ -92,8 +94,9 @@ def test_test_setting_image_does_not_depend_on_occluded_parameters(name):
     assert set(task.occluded_hidden) <= set(task.hidden)
     poses = _poses(name)
     combos = _combos(ranges, 2 if name == "spatula" else 0, np.random.default_rng(13))
-    if name == "spoon":  # one parameter: its ends and three interior points
-        combos = [{"depth": float(d)} for d in np.linspace(*ranges["depth"], 5)]
+    if len(ranges) == 1:  # one parameter: its ends and three interior points
+        ((key, span),) = ranges.items()
+        combos = [{key: float(d)} for d in np.linspace(*span, 5)]
     worst = 0
     for q in poses:
         ref = _render(name, "test", combos[0], q)
@@ -105,7 +108,7 @@ def test_test_setting_image_does_not_depend_on_occluded_parameters(name):
     assert worst == 0
 
 
-@pytest.mark.parametrize("name", ["spatula", "spoon"])
+@pytest.mark.parametrize("name", ["spatula", "spoon", "zipper"])
 def test_training_setting_shows_the_contact(name):
     """Through the glass side, each occluded parameter changes the training image (its ends,
     the others at the low end), and most of all the hidden height at the contact pose."""
@@ -120,7 +123,7 @@ def test_training_setting_shows_the_contact(name):
         b = _render(name, "train", {**base, key: hi}, start)
         changed = int((np.abs(a - b).max(-1) > 8).sum())
         assert changed > 100, (key, changed)
-    height = "floor_z" if name == "spatula" else "depth"
+    height = {"spatula": "floor_z", "spoon": "depth", "zipper": "rail_z"}[name]
     lo, hi = ranges[height]
     a = _render(name, "train", {**base, height: lo}, contact)
     b = _render(name, "train", {**base, height: hi}, contact)

@@ -1,6 +1,6 @@
 """Brackets for the learned policies: an audio-only scripted oracle and a blind scripted policy.
 
-* `AudioOracle` knows everything the camera shows (where the pancake / bowl is) but not the
+* `AudioOracle` knows everything the camera shows (where the pancake / bowl / slider is) but not the
   hidden height. It descends at the expert's slow approach speed and decides that it has touched
   only from the decoded microphone samples (`ContactDetector`: an onset in the 1-8 kHz band that
   stays loud for `sustain_frames` 10 ms frames; a knock, however loud, rings out in one or two
@@ -27,9 +27,10 @@ from client.sim.expert import (
     WaypointExpert,
     spatula_waypoints,
     spoon_waypoints,
+    zipper_waypoints,
 )
 from client.sim.runner import EpisodeResult, make_safety
-from client.sim.tasks import SpatulaTask, SpoonTask, Task
+from client.sim.tasks import SpatulaTask, SpoonTask, Task, ZipperTask
 
 BRACKETS = ("oracle", "blind")
 
@@ -39,6 +40,8 @@ def _height_key(task: Task) -> str:
         return "floor_z"
     if isinstance(task, SpoonTask):
         return "bottom_z"
+    if isinstance(task, ZipperTask):
+        return "rail_z"
     raise TypeError(f"no bracket for task {type(task).__name__}")
 
 
@@ -46,6 +49,8 @@ def height_range(task: Task) -> tuple[float, float]:
     """(lowest, highest) possible hidden surface height of the task, m."""
     if isinstance(task, SpatulaTask):
         return task.floor_range
+    if isinstance(task, ZipperTask):
+        return task.rail_range
     lo, hi = task.depth_range
     return (task.rim_z - hi, task.rim_z - lo)
 
@@ -56,6 +61,8 @@ def _waypoints(task: Task, start: np.ndarray, surface_z: float) -> list:
     believed.hidden = {**task.hidden, _height_key(task): float(surface_z)}
     if isinstance(task, SpatulaTask):
         return spatula_waypoints(believed, start, 0.0, Style())
+    if isinstance(task, ZipperTask):
+        return zipper_waypoints(believed, start, 0.0, Style())
     return spoon_waypoints(believed, start, 0.0, Style())
 
 

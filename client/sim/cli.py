@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-TASK_NAMES = ("spatula", "spoon")
+TASK_NAMES = ("spatula", "spoon", "zipper")  # client.sim.tasks.TASKS
 
 
 def _render_size(text: str) -> tuple[int, int] | None:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from client.sim.tasks import SpatulaTask, SpoonTask, Task
+from client.sim.tasks import SpatulaTask, SpoonTask, Task, ZipperTask
 
 
 def _geometry():
@@ -85,6 +85,9 @@ class WaypointExpert:
 
 PRESS_M = 0.0015  # how far below the known surface the experts aim (a light, steady contact:
 # about 15 N at the arm's joint stiffness, which keeps the spoon's scoop touching too)
+ZIPPER_PRESS_M = 0.001  # the zipper's tooth on its rail (stiffer there: ~30 N at 1 mm)
+TURN_PITCH = -0.5  # the spatula's turn: nose up, rad
+SCOOP_PITCH = 0.25  # the spoon's scoop: nose down about the leading edge, rad
 SLOW_MPS = 0.015  # final approach speed, over the whole range the surface may be in
 SLOW_ZONE_M = 0.012  # the slow approach starts this far above the highest possible surface
 
@@ -128,7 +131,16 @@ def spatula_waypoints(
         Waypoint((x0, y0, z), speed_mps=SLOW_MPS * k, dwell_s=0.2),
         Waypoint((x_end, y0, z), speed_mps=0.04 * k),
         Waypoint((x_end, y0, fz + 0.02), pitch=-0.03, speed_mps=0.03 * k),
-        Waypoint((x_end - 0.01, y0, fz + 0.07), pitch=-0.03, speed_mps=0.04 * k, dwell_s=0.6),
+        Waypoint((x_end - 0.01, y0, fz + 0.10), pitch=-0.03, speed_mps=0.04 * k),
+        # The turn: the wrist tips the blade nose-up about its edge while rising; the pancake
+        # slides back against the lip and is carried tilted.
+        Waypoint(
+            (x_end - 0.01, y0, fz + 0.12),
+            pitch=TURN_PITCH,
+            speed_mps=0.02 * k,
+            pitch_speed_rps=0.5 * k,
+            dwell_s=0.6,
+        ),
     ]
 
 
@@ -143,14 +155,41 @@ def spoon_waypoints(
     x0, y0, _ = start[:3, 3]
     z = bz - PRESS_M - style.press_m
     k = style.speed
-    x1 = x0 + 0.04 + style.reach_m
+    x1 = x0 + 0.06 + style.reach_m
     return [
+        # Beside the heap: fast to just above the highest possible bottom, slowly to the bottom.
         Waypoint((x0, y0, task.rim_z - task.depth_range[0] + SLOW_ZONE_M), speed_mps=0.08 * k),
         Waypoint((x0, y0, z), speed_mps=SLOW_MPS * k, dwell_s=0.2),
-        # The scoop: tilt about the tip while it stays on the bottom, then drag along it.
-        Waypoint((x0 + 0.005, y0, z), pitch=-0.45, speed_mps=0.01 * k, pitch_speed_rps=0.35 * k),
-        Waypoint((x1, y0, z), pitch=-0.45, speed_mps=0.025 * k),
-        Waypoint((x1, y0, task.rim_z + 0.05), pitch=-0.45, speed_mps=0.05 * k, dwell_s=0.6),
+        # The scoop: tilt nose-down about the leading edge on the bottom (the plate becomes a
+        # ramp), drag it through the heap, tip it back while rising (the grains slide against
+        # the back wall), lift out above the rim.
+        Waypoint((x0, y0, z), pitch=SCOOP_PITCH, speed_mps=0.01 * k, pitch_speed_rps=0.35 * k),
+        Waypoint((x1, y0, z), pitch=SCOOP_PITCH, speed_mps=0.02 * k),
+        Waypoint((x1, y0, z + 0.008), pitch=SCOOP_PITCH, speed_mps=0.02 * k),
+        Waypoint((x1, y0, bz + 0.035), pitch=-0.4, speed_mps=0.03 * k, pitch_speed_rps=0.8 * k),
+        Waypoint((x1 - 0.01, y0, task.rim_z + 0.06), pitch=-0.4, speed_mps=0.04 * k, dwell_s=0.6),
+    ]
+
+
+def zipper_waypoints(
+    task: ZipperTask,
+    start: np.ndarray,
+    height_error_m: float = 0.0,
+    style: Style = Style(),
+) -> list[Waypoint]:
+    rz = task.hidden["rail_z"] + height_error_m
+    x0, y0, _ = start[:3, 3]
+    z = rz - ZIPPER_PRESS_M - style.press_m
+    k = style.speed
+    x1 = x0 + 0.085 + style.reach_m
+    return [
+        # Fast to just above the highest possible rail, then slowly through the slider's frame
+        # until the tooth is on the (known) rail.
+        Waypoint((x0, y0, task.rail_range[1] + SLOW_ZONE_M), speed_mps=0.08 * k),
+        Waypoint((x0, y0, z), speed_mps=SLOW_MPS * k, dwell_s=0.2),
+        # Drag the slider along: the tooth slides on the rail and pushes the frame.
+        Waypoint((x1, y0, z), speed_mps=0.03 * k),
+        Waypoint((x1, y0, task.wall_top + 0.02), speed_mps=0.05 * k, dwell_s=0.3),
     ]
 
 
@@ -167,4 +206,6 @@ def make_expert(task: Task, height_error_m: float = 0.0, *, vary: bool = True) -
         return WaypointExpert(spatula_waypoints(task, start, height_error_m, style), start, dt)
     if isinstance(task, SpoonTask):
         return WaypointExpert(spoon_waypoints(task, start, height_error_m, style), start, dt)
+    if isinstance(task, ZipperTask):
+        return WaypointExpert(zipper_waypoints(task, start, height_error_m, style), start, dt)
     raise TypeError(f"no expert for task {type(task).__name__}")

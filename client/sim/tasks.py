@@ -1,14 +1,19 @@
-"""Two contact-rich tasks patterned on the paper, where contact is hard to see and easy to hear.
+"""Three contact-rich tasks patterned on the paper's, where contact is hard to see and easy to hear.
 
 * `spatula` (like the paper's flipping): slide a thin spatula under a flat "pancake" lying on the
-  floor of a pan, then lift it. The pan floor's height varies per episode and the pan's walls
-  hide the floor, the blade and the pancake's underside from the fixed camera; the pancake's
-  thickness varies too, so its visible top does not give the floor away. The blade has to be
-  on the floor to get under the pancake (a blade even a few millimetres high pushes it away),
-  while pressing hard is a failure (peak force limit): the policy has to feel the floor.
-* `spoon` (like scooping): push a spoon down to the bottom of an opaque bowl whose depth varies
-  per episode, tilt it while touching the bottom (the scoop), and lift it out. The camera looks
-  at the bowl from a low angle, so the bottom is hidden; only the arm's height is visible.
+  floor of a pan, lift it clear of the pan and turn it (tip the blade with the wrist). The pan
+  floor's height varies per episode and the pan's walls hide the floor, the blade and the
+  pancake's underside from the fixed camera; the pancake's thickness varies too, so its visible
+  top does not give the floor away. The blade has to be on the floor to get under the pancake
+  (a blade even a few millimetres high pushes it away), while pressing hard is a failure (peak
+  force limit): the policy has to feel the floor.
+* `spoon` (like scooping): push a scoop down to the bottom of a bowl whose depth varies per
+  episode, beside a heap of grains (small spheres), tilt it on the bottom, drag it through the
+  heap and carry the grains out; success counts the grains in the scoop above the rim. A scoop
+  that stays a few millimetres above the bottom pushes the grains ahead of it.
+* `zipper` (like zipping): lower a tooth through a slider's frame onto a rail of hidden height
+  and drag the slider along it, the tooth sliding on the rail; a tooth a few millimetres high
+  passes over the frame.
 
 Each task has `reset(seed, setting)`, `success()`, `reward()`, `done()`, and train / test visual
 settings: colours, table texture, lighting and distractor objects drawn from disjoint ranges,
@@ -36,6 +41,7 @@ SETTINGS = ("train", "test")
 # squeezed millimetres deep by the (much heavier) arm, and a thin blade then slices into it.
 HARD = 'solref="0.004 1" solimp="0.95 0.99 0.0005"'
 CONTROL_RATE_HZ = 30.0
+WALLS = ("front", "back", "left", "right")
 
 
 # --------------------------------------------------------------------------------------------
@@ -331,6 +337,8 @@ class SpatulaTask(Task):
     stop_half_height = 0.02
     test_rim_m = 0.02  # visual-only rim on the front wall in the test setting
     handle_len = 0.2
+    lift_needed_m = 0.05  # success: the pancake's underside this far above the floor ...
+    turn_needed_rad = float(np.deg2rad(20.0))  # ... and turned (tilted) by at least this
     tcp_in_tool = (0.1, 0.0, 0.2 + 2 * 0.0025)  # front edge of the blade, bottom face
     # Hidden parameters the test-setting camera must not see (tests/test_sim_visibility.py).
     occluded_hidden = (
@@ -421,7 +429,8 @@ class SpatulaTask(Task):
         L = self.handle_len
         rgba = _rgba(v.tool_rgb)
         return (
-            f'<geom name="handle" type="capsule" fromto="0 0 0.02 0 0 {L - 0.012:.4f}" '
+            # the handle the hand grips (tool contract: a bar through z 0.085-0.11 m)
+            f'<geom name="handle" type="capsule" fromto="0 0 0.07 0 0 {L - 0.012:.4f}" '
             f'size="0.008" rgba="{rgba}" contype="0" conaffinity="0"/>'
             f'<geom name="neck" type="box" size="0.006 0.02 0.006" pos="0.004 0 {L - 0.006:.4f}" '
             f'rgba="{rgba}" contype="0" conaffinity="0"/>'
@@ -451,11 +460,11 @@ class SpatulaTask(Task):
         return float(self._body_pos("pancake")[2] - self.edge_half - hd["floor_z"])
 
     def on_spatula(self) -> bool:
-        """The pancake rests on the blade: touching it, not touching the floor."""
+        """The pancake rests on the blade: touching it, touching no part of the pan."""
         m, d = self.sim.model, self.sim.data
         pan = {m.geom("pancake").id, m.geom("pancake_foot").id}
         blade = {m.geom("blade").id, m.geom("edge").id}
-        ground = {m.geom("floor").id, m.geom("stop").id}
+        ground = {m.geom(n).id for n in ("floor", "stop", *(f"wall_{w}" for w in WALLS))}
         touching_blade = touching_floor = False
         for i in range(d.ncon):
             g = {int(d.contact[i].geom1), int(d.contact[i].geom2)}
@@ -465,48 +474,70 @@ class SpatulaTask(Task):
                 touching_floor = True
         return touching_blade and not touching_floor
 
+    def pancake_tilt(self) -> float:
+        """Angle between the pancake's axis and the vertical, rad (0: lying flat)."""
+        z = self.sim.data.body("pancake").xmat.reshape(3, 3)[:, 2]
+        return float(np.arccos(np.clip(z[2], -1.0, 1.0)))
+
     def success(self) -> bool:
         return (
             self.peak_force_n <= self.force_limit_n
-            and self.lift_height() >= 0.03
+            and self.lift_height() >= self.lift_needed_m
             and self.on_spatula()
+            and self.pancake_tilt() >= self.turn_needed_rad
         )
 
     def reward(self) -> float:
-        """In [0, 1]: the pancake's lift height (up to 5 cm) while on the spatula, halved when
-        the force limit was exceeded."""
-        lift = float(np.clip(self.lift_height() / 0.05, 0.0, 1.0))
-        r = lift if self.on_spatula() else 0.25 * lift
+        """In [0, 1]: the pancake's lift height (up to `lift_needed_m`, 0.6 of it) and its turn
+        (tilt up to `turn_needed_rad`, 0.4) while it rests on the spatula (a quarter of the lift
+        part otherwise), halved when the force limit was exceeded."""
+        lift = float(np.clip(self.lift_height() / self.lift_needed_m, 0.0, 1.0))
+        turn = float(np.clip(self.pancake_tilt() / self.turn_needed_rad, 0.0, 1.0))
+        r = 0.6 * lift + 0.4 * turn if self.on_spatula() else 0.15 * lift
         return float(r * (0.5 if self.peak_force_n > self.force_limit_n else 1.0))
 
     def metrics(self) -> dict:
         return {
             **super().metrics(),
             "lift_height_m": round(self.lift_height(), 4),
+            "pancake_tilt_deg": round(float(np.degrees(self.pancake_tilt())), 1),
             "on_spatula": self.on_spatula(),
         }
 
 
 # --------------------------------------------------------------------------------------------
-# Spoon to the bottom of a bowl
+# Spoon: scoop granular material from the bottom of a bowl of hidden depth
 # --------------------------------------------------------------------------------------------
 class SpoonTask(Task):
-    """Push the spoon to the hidden bottom of the bowl, tilt it while touching the bottom, lift."""
+    """Push the scoop to the hidden bottom of the bowl beside a heap of grains, tilt it on the
+    bottom, drag it through the heap, tip it back and lift the grains out."""
 
     name = "spoon"
-    max_duration_s = 14.0
-    force_limit_n = 40.0
+    max_duration_s = 16.0
+    force_limit_n = 50.0
     depth_range = (0.045, 0.10)  # bowl depth below the rim (hidden), m
     center = (0.55, 0.0)
     rim_z = 0.13
-    bowl_radius = 0.075
+    bowl_radius = 0.09
     n_wall = 16
     handle_len = 0.25
-    head = (0.012, 0.02, 0.025)  # ellipsoid radii (tool x, y, z)
-    tcp_in_tool = (0.0, 0.0, 0.25 + 0.025 + 0.025)  # head centre at L + rz; tip one rz lower
-    scoop_tilt_rad = np.deg2rad(20.0)
+    # The scoop: a plate (tool x 0 .. 2 * half-x, forward) with a rounded leading edge, side
+    # walls and a back wall; open at the front and the top.
+    scoop_half = (0.02, 0.018, 0.001)
+    scoop_wall = 0.009  # wall height above the plate
+    tcp_in_tool = (0.04, 0.0, 0.25 + 0.002)  # the leading edge, bottom face
+    # The granular material: small spheres in a heap on the bottom, ahead of the scoop.
+    grain_radius = 0.003
+    grain_grid = (4, 3, 2)  # along x, along y, layers
+    heap_x0 = -0.012  # where the heap starts along x, relative to the bowl centre
+    carry_needed = 6  # success: at least this many grains in the scoop above the rim
     # The bowl's position (bowl_dx, bowl_dy) is visible by design (its outside); its depth is not.
     occluded_hidden = ("depth",)
+
+    @property
+    def n_grains(self) -> int:
+        nx, ny, nl = self.grain_grid
+        return nx * ny * nl
 
     def _sample_hidden(self, rng: np.random.Generator) -> dict:
         depth = float(rng.uniform(*self.depth_range))
@@ -517,15 +548,27 @@ class SpoonTask(Task):
             "bowl_dy": float(rng.uniform(-0.01, 0.01)),
         }
 
+    def _bowl_xy(self) -> tuple[float, float]:
+        hd = self.hidden
+        return self.center[0] + hd["bowl_dx"], self.center[1] + hd["bowl_dy"]
+
     def _world_xml(self, v: Visuals) -> str:
         hd = self.hidden
-        cx, cy = self.center[0] + hd["bowl_dx"], self.center[1] + hd["bowl_dy"]
+        cx, cy = self._bowl_xy()
         bz = hd["bottom_z"]
         R = self.bowl_radius
         cont = _rgba(v.container_rgb)
         parts = [
-            f'<geom name="bottom" type="cylinder" size="{R + 0.005:.4f} {bz / 2:.5f}" '
-            f'pos="{cx:.4f} {cy:.4f} {bz / 2:.5f}" rgba="{cont}" friction="0.8 0.005 0.0001"/>'
+            # The bottom the tool meets is a box inside the round bottom (box-box contacts are
+            # robust; the scoop's plate on MuJoCo's cylinder face once spiked to 3.8 kN). The
+            # round bottom is what the camera sees and what holds the grains (collision bit 2,
+            # which the grains have and the tool has not).
+            f'<geom name="bottom" type="box" size="0.08 0.04 {bz / 2:.5f}" '
+            f'pos="{cx:.4f} {cy:.4f} {bz / 2:.5f}" rgba="{cont}" group="3" '
+            f'friction="0.8 0.005 0.0001"/>',
+            f'<geom name="bottom_round" type="cylinder" size="{R + 0.005:.4f} {bz / 2:.5f}" '
+            f'pos="{cx:.4f} {cy:.4f} {bz / 2 - 0.0001:.5f}" rgba="{cont}" contype="2" '
+            f'conaffinity="2" friction="0.8 0.005 0.0001"/>',
         ]
         t = 0.008
         half_w = (R + t) * np.tan(np.pi / self.n_wall) + 0.002
@@ -534,7 +577,7 @@ class SpoonTask(Task):
             px, py = cx + (R + t) * np.cos(a), cy + (R + t) * np.sin(a)
             qw, qz = np.cos(a / 2), np.sin(a / 2)
             # Visibility protocol: in "train" the segments facing the camera are glass, so the
-            # bottom and the spoon's head on it are visible; in "test" the bowl is opaque.
+            # bottom, the grains and the scoop on it are visible; in "test" the bowl is opaque.
             rgba = cont
             if v.contact_visible and np.sin(a) < -0.1:
                 rgba = _fmt([*v.container_rgb, GLASS_ALPHA])
@@ -543,76 +586,274 @@ class SpoonTask(Task):
                 f'pos="{px:.4f} {py:.4f} {self.rim_z / 2:.4f}" quat="{qw:.6f} 0 0 {qz:.6f}" '
                 f'rgba="{rgba}"/>'
             )
+        # The grains: a heap of layers on the bottom, each layer shifted by half a pitch along
+        # x into the grooves of the one below (placed a little low: the settle before the
+        # episode lifts them). Rolling friction (condim 6) makes them behave like sand rather
+        # than marbles.
+        r = self.grain_radius
+        nx, ny, nl = self.grain_grid
+        pitch = 2 * r + 0.0002
+        rgba = _rgba(v.object_rgb)
+        x0 = cx + self.heap_x0 + r
+        y0 = cy - (ny - 1) * pitch / 2
+        k = 0
+        for layer in range(nl):
+            off = 0.5 * pitch * layer
+            z = bz + r + 0.0002 + layer * (2 * r * 0.82)
+            for i in range(nx):
+                for j in range(ny):
+                    px, py = x0 + i * pitch + off, y0 + j * pitch
+                    parts.append(
+                        f'<body name="grain{k}" pos="{px:.5f} {py:.5f} {z:.5f}">'
+                        f'<freejoint/><geom name="grain{k}" type="sphere" size="{r}" '
+                        f'mass="0.0005" rgba="{rgba}" condim="6" contype="3" conaffinity="3" '
+                        f'friction="0.8 0.005 0.0005"/></body>'
+                    )
+                    k += 1
         return "\n".join(parts)
 
     def _tool_xml(self, v: Visuals) -> str:
         L = self.handle_len
-        rx, ry, rz = self.head
+        hx, hy, hz = self.scoop_half
+        w, h = 0.0015, self.scoop_wall
         rgba = _rgba(v.tool_rgb)
+        # priority: the scoop's friction applies to its contacts (grains roll little on it)
+        metal = 'rgba="0.78 0.78 0.8 1" friction="0.5 0.005 0.002" priority="1" condim="6"'
         return (
-            f'<geom name="handle" type="capsule" fromto="0 0 0.02 0 0 {L:.4f}" size="0.006" '
+            # the handle the hand grips (tool contract: a bar through z 0.085-0.11 m)
+            f'<geom name="handle" type="capsule" fromto="0 0 0.07 0 0 {L - h:.4f}" size="0.006" '
             f'rgba="{rgba}" contype="0" conaffinity="0"/>'
-            f'<geom name="spoon_head" type="ellipsoid" size="{rx} {ry} {rz}" '
-            f'pos="0 0 {L + rz:.4f}" rgba="0.78 0.78 0.8 1" friction="0.3 0.005 0.0001" '
-            f'priority="1" condim="4"/>'
+            f'<geom name="scoop" type="box" size="{hx} {hy} {hz}" pos="{hx} 0 {L + hz:.4f}" '
+            f"{metal}/>"
+            f'<geom name="scoop_edge" type="capsule" fromto="{2 * hx} {-hy} {L + hz:.4f} '
+            f'{2 * hx} {hy} {L + hz:.4f}" size="{hz}" {metal}/>'
+            f'<geom name="scoop_back" type="box" size="{w} {hy + w} {h / 2}" '
+            f'pos="{-w} 0 {L - h / 2:.4f}" {metal}/>'
+            f'<geom name="scoop_left" type="box" size="{hx} {w} {h / 2}" '
+            f'pos="{hx} {hy + w} {L - h / 2:.4f}" {metal}/>'
+            f'<geom name="scoop_right" type="box" size="{hx} {w} {h / 2}" '
+            f'pos="{hx} {-hy - w} {L - h / 2:.4f}" {metal}/>'
         )
 
     def start_pose(self) -> np.ndarray:
-        hd = self.hidden
-        cx, cy = self.center[0] + hd["bowl_dx"], self.center[1] + hd["bowl_dy"]
+        cx, cy = self._bowl_xy()
         return _down_pose((cx - 0.03, cy, self.rim_z + 0.04))
 
     def _on_reset(self) -> None:
-        self.scooped = False  # touched the bottom while tilted by at least scoop_tilt_rad
-        self.scrape_m = 0.0  # path length along the bottom while tilted (the scoop)
         self.reached_bottom = False
-        self._last_tcp = self.sim.tcp_pose()[:3, 3].copy()
-
-    def tilt(self) -> float:
-        """Angle between the spoon axis (tool z) and straight down, rad."""
-        z = self.sim.tcp_pose()[:3, 2]
-        return float(np.arccos(np.clip(-z[2], -1.0, 1.0)))
+        m = self.sim.model
+        self._grain_bodies = [m.body(f"grain{k}").id for k in range(self.n_grains)]
 
     def _monitor(self, sim: Simulation) -> None:
         super()._monitor(sim)
-        tcp = sim.tcp_pose()[:3, 3]
-        on_bottom = self._touching("bottom") > 0.2
-        if on_bottom:
+        if not self.reached_bottom and self._touching("bottom") > 0.2:
             self.reached_bottom = True
-            if self.tilt() >= self.scoop_tilt_rad:
-                self.scooped = True
-                self.scrape_m += float(np.linalg.norm(tcp[:2] - self._last_tcp[:2]))
-        self._last_tcp = tcp.copy()
+
+    def _in_scoop(self) -> np.ndarray:
+        """Which grains are inside the scoop: between its walls, on its plate, below the walls'
+        top (in the tool frame, a grain's radius of margin)."""
+        tool = self.sim.data.body("tool")
+        local = (self.sim.data.xpos[self._grain_bodies] - tool.xpos) @ tool.xmat.reshape(3, 3)
+        hx, hy, _ = self.scoop_half
+        L, r = self.handle_len, self.grain_radius
+        return (
+            (local[:, 0] > -r)
+            & (local[:, 0] < 2 * hx + r)
+            & (np.abs(local[:, 1]) < hy + r)
+            & (local[:, 2] < L + r)
+            & (local[:, 2] > L - self.scoop_wall - 2 * r)
+        )
+
+    def grains_in_scoop(self) -> int:
+        return int(self._in_scoop().sum())
+
+    def carried(self) -> int:
+        """Grains in the scoop and above the bowl's rim (carried out)."""
+        above = self.sim.data.xpos[self._grain_bodies][:, 2] > self.rim_z
+        return int((self._in_scoop() & above).sum())
 
     def lifted_out(self) -> bool:
         return bool(self.sim.tcp_pose()[2, 3] >= self.rim_z + 0.015)
 
     def success(self) -> bool:
-        return self.peak_force_n <= self.force_limit_n and self.scooped and self.lifted_out()
+        return self.peak_force_n <= self.force_limit_n and self.carried() >= self.carry_needed
 
     def reward(self) -> float:
-        """In [0, 1]: half for reaching the bottom, plus the scoop's length along the bottom
-        (up to 3 cm) for the other half, scaled by 1 if lifted out (0.5 if not), halved when the
-        force limit was exceeded."""
-        r = 0.5 * float(self.reached_bottom) + 0.5 * float(np.clip(self.scrape_m / 0.03, 0, 1))
-        r *= 1.0 if self.lifted_out() else 0.5
+        """In [0, 1]: a quarter for reaching the bottom, three quarters for the grains carried
+        out above the rim (up to `carry_needed`), halved when the force limit was exceeded."""
+        carried = float(np.clip(self.carried() / self.carry_needed, 0.0, 1.0))
+        r = 0.25 * float(self.reached_bottom) + 0.75 * carried
         return float(r * (0.5 if self.peak_force_n > self.force_limit_n else 1.0))
 
     def metrics(self) -> dict:
         return {
             **super().metrics(),
             "reached_bottom": self.reached_bottom,
-            "scooped": self.scooped,
-            "scrape_m": round(self.scrape_m, 4),
+            "grains_in_scoop": self.grains_in_scoop(),
+            "carried": self.carried(),
             "lifted_out": self.lifted_out(),
         }
 
 
-TASKS = {"spatula": SpatulaTask, "spoon": SpoonTask}
+# --------------------------------------------------------------------------------------------
+# Zipper: hook a slider at a hidden height and drag it along its track
+# --------------------------------------------------------------------------------------------
+class ZipperTask(Task):
+    """Lower the tool's tooth through the slider's frame onto the rail below it (the rail's
+    height is hidden), then drag the slider along the rail, the tooth sliding on the rail."""
+
+    name = "zipper"
+    max_duration_s = 14.0
+    force_limit_n = 60.0
+    rail_range = (0.03, 0.07)  # height of the rail's top surface (hidden), m
+    center = (0.55, 0.0)
+    wall_top = 0.125
+    inner_x = (-0.16, 0.16)  # the channel, relative to center
+    inner_y = 0.06
+    slider_x0 = -0.07  # the slider's start, relative to center
+    travel = 0.14  # how far the slider can move along the rail, m
+    success_travel_m = 0.06  # success: the slider moved at least this far
+    frame_gap = 0.0005  # the slider's frame starts this far above the rail
+    frame_height = 0.003  # so a tooth more than gap + height above the rail misses it
+    frame_inner = (0.008, 0.012)  # half-size of the frame's opening (x, y)
+    frame_wall = 0.004
+    tooth_half = (0.003, 0.008, 0.006)
+    rod_len = 0.2  # flange to the tooth's top
+    test_rim_m = 0.02
+    tcp_in_tool = (0.0, 0.0, 0.2 + 2 * 0.006)  # the tooth's bottom face
+    # The slider's start position is fixed (known); the rail height is what must be felt.
+    occluded_hidden = ("rail_z",)
+
+    def _sample_hidden(self, rng: np.random.Generator) -> dict:
+        return {"rail_z": float(rng.uniform(*self.rail_range))}
+
+    def _world_xml(self, v: Visuals) -> str:
+        rz = self.hidden["rail_z"]
+        cx, cy = self.center
+        x0, x1 = cx + self.inner_x[0], cx + self.inner_x[1]
+        xm, xh = (x0 + x1) / 2, (x1 - x0) / 2
+        y, t, wt = self.inner_y, 0.01, self.wall_top
+        cont = _rgba(v.container_rgb)
+        parts = [
+            # The channel's floor and the rail on it: the rail's top is the hidden surface.
+            f'<geom name="channel_floor" type="box" size="{xh:.4f} {y:.4f} {(rz - 0.01) / 2:.5f}" '
+            f'pos="{xm:.4f} {cy:.4f} {(rz - 0.01) / 2:.5f}" rgba="{cont}"/>',
+            f'<geom name="rail" type="box" size="{xh:.4f} 0.02 0.005" '
+            f'pos="{xm:.4f} {cy:.4f} {rz - 0.005:.5f}" rgba="0.55 0.55 0.58 1" '
+            f'friction="0.4 0.005 0.0001"/>',
+        ]
+        walls = [
+            ("wall_front", xm, cy - y - t, xh + 2 * t, t),
+            ("wall_back", xm, cy + y + t, xh + 2 * t, t),
+            ("wall_left", x0 - t, cy, t, y),
+            ("wall_right", x1 + t, cy, t, y),
+        ]
+        for name, px, py, sx, sy in walls:
+            # Visibility protocol as the pan's: glass front wall in "train", opaque with a
+            # visual-only rim in "test".
+            rgba = cont
+            if name == "wall_front" and v.contact_visible:
+                rgba = _fmt([*v.container_rgb, GLASS_ALPHA])
+            parts.append(
+                f'<geom name="{name}" type="box" size="{sx:.4f} {sy:.4f} {wt / 2:.4f}" '
+                f'pos="{px:.4f} {py:.4f} {wt / 2:.4f}" rgba="{rgba}"/>'
+            )
+            if name == "wall_front" and not v.contact_visible and self.test_rim_m > 0:
+                rh = self.test_rim_m / 2
+                parts.append(
+                    f'<geom name="wall_front_rim" type="box" size="{sx:.4f} {sy:.4f} {rh:.4f}" '
+                    f'pos="{px:.4f} {py:.4f} {wt + rh:.4f}" rgba="{cont}" contype="0" '
+                    f'conaffinity="0"/>'
+                )
+        # The slider: a rectangular frame just above the rail on a slide joint along x, with
+        # friction (a zipper's resistance). A tooth that reaches the rail catches the frame's
+        # front wall; one more than gap + height above the rail passes over it.
+        ix, iy = self.frame_inner
+        w = self.frame_wall
+        h = self.frame_height / 2
+        zc = rz + self.frame_gap + h
+        rgba = _rgba(v.object_rgb)
+        sx0 = cx + self.slider_x0
+        frame = [
+            ("slider_front", ix + w / 2, 0.0, w / 2, iy + w),
+            ("slider_back", -ix - w / 2, 0.0, w / 2, iy + w),
+            ("slider_left", 0.0, iy + w / 2, ix, w / 2),
+            ("slider_right", 0.0, -iy - w / 2, ix, w / 2),
+        ]
+        geoms = "".join(
+            f'<geom name="{n}" type="box" size="{hx:.4f} {hy:.4f} {h:.4f}" pos="{px:.4f} '
+            f'{py:.4f} 0" rgba="{rgba}" friction="0.4 0.005 0.0001" {HARD}/>'
+            for n, px, py, hx, hy in frame
+        )
+        parts.append(
+            f'<body name="slider" pos="{sx0:.4f} {cy:.4f} {zc:.5f}">'
+            f'<joint name="slider_x" type="slide" axis="1 0 0" range="0 {self.travel:.3f}" '
+            f'frictionloss="4" damping="15"/>'
+            f'<inertial pos="0 0 0" mass="0.1" diaginertia="1e-4 1e-4 1e-4"/>'
+            f"{geoms}</body>"
+        )
+        return "\n".join(parts)
+
+    def _contact_xml(self) -> str:
+        # the frame rides just above the rail on its joint; it does not rub the rail or floor
+        return '<exclude body1="slider" body2="world"/>'
+
+    def _tool_xml(self, v: Visuals) -> str:
+        tx, ty, tz = self.tooth_half
+        L = self.rod_len
+        rgba = _rgba(v.tool_rgb)
+        return (
+            # the handle the hand grips (tool contract: a bar through z 0.085-0.11 m)
+            f'<geom name="handle" type="capsule" fromto="0 0 0.07 0 0 0.15" size="0.008" '
+            f'rgba="{rgba}" contype="0" conaffinity="0"/>'
+            f'<geom name="rod" type="capsule" fromto="0 0 0.15 0 0 {L:.4f}" size="0.0025" '
+            f'rgba="0.75 0.75 0.78 1" contype="0" conaffinity="0"/>'
+            f'<geom name="tooth" type="box" size="{tx} {ty} {tz}" pos="0 0 {L + tz:.4f}" '
+            f'rgba="0.75 0.75 0.78 1" friction="0.4 0.005 0.0001" priority="1" condim="4"/>'
+        )
+
+    def start_pose(self) -> np.ndarray:
+        cx, cy = self.center
+        return _down_pose((cx + self.slider_x0, cy, self.wall_top + 0.03))
+
+    def travel_m(self) -> float:
+        """How far the slider has moved along the rail (m)."""
+        return float(self.sim.data.joint("slider_x").qpos[0])
+
+    def _on_reset(self) -> None:
+        self.max_travel_m = 0.0
+        self.rail_slide_m = 0.0  # the tooth's path sliding on the rail (sustained contact)
+        self._last_tcp = self.sim.tcp_pose()[:3, 3].copy()
+
+    def _monitor(self, sim: Simulation) -> None:
+        super()._monitor(sim)
+        tcp = sim.tcp_pose()[:3, 3]
+        if self._touching("rail") > 0.2:
+            self.rail_slide_m += float(np.linalg.norm(tcp[:2] - self._last_tcp[:2]))
+        self._last_tcp = tcp.copy()
+
+    def success(self) -> bool:
+        return self.peak_force_n <= self.force_limit_n and self.travel_m() >= self.success_travel_m
+
+    def reward(self) -> float:
+        """In [0, 1]: the slider's travel up to the success distance, halved when the force
+        limit was exceeded."""
+        r = float(np.clip(self.travel_m() / self.success_travel_m, 0.0, 1.0))
+        return float(r * (0.5 if self.peak_force_n > self.force_limit_n else 1.0))
+
+    def metrics(self) -> dict:
+        return {
+            **super().metrics(),
+            "travel_m": round(self.travel_m(), 4),
+            "rail_slide_m": round(self.rail_slide_m, 4),
+        }
+
+
+TASKS = {"spatula": SpatulaTask, "spoon": SpoonTask, "zipper": ZipperTask}
 
 
 def make_task(name: str, **kwargs) -> Task:
-    """A task by name ("spatula" or "spoon"); keyword arguments go to `Task`."""
+    """A task by name (a key of `TASKS`); keyword arguments go to `Task`."""
     if name not in TASKS:
         raise ValueError(f"task must be one of {sorted(TASKS)}, got {name!r}")
     return TASKS[name](**kwargs)
