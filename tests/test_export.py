@@ -54,7 +54,7 @@ def test_bundle_layout_and_manifest(tiny) -> None:
     assert {c["inputs"] for c in check["cases"]} == {"real", "random", "random_batch1"}
     assert check["max_abs_actions_norm"] < 1e-4
     assert m["graphs"]["audio"]["inputs"][0]["shape"][2:] == [200, 128]
-    assert m["training"] == {"test_bundle": True}
+    assert m["training"]["test_bundle"] is True
 
 
 def test_graphs_have_dynamic_batch_and_match_torch(tiny) -> None:

@@ -72,6 +72,24 @@ def test_memory_bank_follows_with_momentum() -> None:
     assert torch.allclose(bank.video.norm(dim=1), torch.ones(5))
 
 
+def test_same_episode_negatives_stay_in_the_episode_and_away_in_time() -> None:
+    from ht_service.policy.avid import ClipSet, same_episode_negatives
+
+    names = ["a"] * 6 + ["b"] * 6
+    times = np.array([0, 1, 2, 3, 4, 5] * 2, dtype=float)
+    clips = ClipSet(names, times, np.zeros((12, 1), int), np.zeros((12, 1, 2, 2), np.float32), {})
+    y = torch.tensor([0, 8])
+    idx = same_episode_negatives(y, clips, 500, 2.5, torch.Generator().manual_seed(0))
+    ep = np.array(names)
+    for row, anchor in zip(idx.numpy(), y.numpy(), strict=True):
+        assert np.all(ep[row] == ep[anchor])
+        assert set(row.tolist()) == {i for i in range(12) if ep[i] == ep[anchor]
+                                     and abs(times[i] - times[anchor]) >= 2.5}  # fmt: skip
+    # an episode with no clip far enough: uniform over the other clips instead
+    idx = same_episode_negatives(y, clips, 50, 10.0, torch.Generator().manual_seed(0))
+    assert not (idx == y.unsqueeze(1)).any()
+
+
 def test_retrieval_accuracy_and_chance() -> None:
     x = torch.nn.functional.normalize(torch.randn(20, 8, generator=torch.Generator()), dim=1)
     r = retrieval_accuracy(x, x)
@@ -142,9 +160,11 @@ def test_resume_matches_an_uninterrupted_run(run, episodes: Path, tmp_path: Path
     torch.testing.assert_close(a["memory"]["audio"], b["memory"]["audio"], rtol=0, atol=0)
 
 
-def test_cma_stage_runs(episodes: Path, tmp_path: Path) -> None:
+def test_cma_stage_and_options_run(episodes: Path, tmp_path: Path) -> None:
+    """The CMA stage from epoch 2, with same-episode negatives and the in-batch term."""
     cfg = AvidConfig.tiny(epochs=2, clip_stride=4, batch_size=16, cma=True, cma_start_epoch=2,
-                          cma_pos_k=4, cma_num_negatives_within=8, num_threads=1)  # fmt: skip
+                          cma_pos_k=4, cma_num_negatives_within=8, same_episode_negatives=0.5,
+                          in_batch_weight=1.0, loss="infonce", num_threads=1)  # fmt: skip
     rec = pretrain_avid(episodes, tmp_path / "cma", cfg, progress=False)
     rows = [json.loads(x) for x in (tmp_path / "cma" / "metrics.jsonl").read_text().splitlines()]
     assert [r.get("cma") for r in rows[1:]] == [False, True]

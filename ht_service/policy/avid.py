@@ -213,19 +213,31 @@ def sample_excluding(excluded: torch.Tensor, n: int, k: int, gen: torch.Generato
 def same_episode_negatives(
     y: torch.Tensor, clips: ClipSet, k: int, gap_s: float, gen: torch.Generator
 ) -> torch.Tensor:
-    """(B, k) clips of each anchor's own episode at least ``gap_s`` from it in time; where
-    an episode has none that far, a uniform draw over all other clips stands in."""
+    """(B, k) clips of each anchor's own episode at least ``gap_s`` from it in time (uniform
+    over those; clips are in time order within an episode). An anchor whose episode has none
+    that far gets uniform draws over all other clips instead."""
     n = len(clips)
-    lo = torch.from_numpy(clips.episode_start[y.numpy()])
-    hi = torch.from_numpy(clips.episode_end[y.numpy()])
-    u = torch.rand((len(y), k), generator=gen)
-    idx = lo.unsqueeze(1) + (u * (hi - lo).unsqueeze(1)).long()
-    t = torch.from_numpy(clips.times_s)
-    near = (t[idx] - t[y].unsqueeze(1)).abs() < gap_s
-    if near.any():
-        other = sample_excluding(y.unsqueeze(1), n, k, gen)
-        idx = torch.where(near, other, idx)
-    return idx
+    t = clips.times_s
+    out = torch.empty((len(y), k), dtype=torch.long)
+    for i, yi in enumerate(y.tolist()):
+        lo, hi = int(clips.episode_start[yi]), int(clips.episode_end[yi])
+        a = lo + int(np.searchsorted(t[lo:hi], t[yi] - gap_s, side="right"))
+        b = lo + int(np.searchsorted(t[lo:hi], t[yi] + gap_s, side="left"))
+        before, after = a - lo, hi - b
+        if before + after == 0:
+            out[i] = sample_excluding(torch.tensor([[yi]]), n, k, gen)[0]
+            continue
+        r = torch.randint(0, before + after, (k,), generator=gen)
+        out[i] = torch.where(r < before, lo + r, b + r - before)
+    return out
+
+
+def in_batch_loss(v: torch.Tensor, a: torch.Tensor, temperature: float) -> torch.Tensor:
+    """Symmetric cross-modal InfoNCE among the batch's current embeddings (row i of ``v``
+    matches row i of ``a``): the optional in-batch term (``in_batch_weight``)."""
+    logits = v @ a.T / temperature
+    target = torch.arange(v.shape[0], device=v.device)
+    return 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target))
 
 
 def nce_loss(pos: torch.Tensor, neg: torch.Tensor, log_z: float, k: int) -> torch.Tensor:
@@ -704,6 +716,8 @@ def pretrain_avid(
                 )
             else:
                 xm = 0.5 * (info_nce_loss(v2a_pos, v2a_neg) + info_nce_loss(a2v_pos, a2v_neg))
+            if cfg.in_batch_weight > 0:
+                xm = xm + cfg.in_batch_weight * in_batch_loss(v, a, t)
             loss = xm
             cma_l = torch.zeros(())
             if use_cma and positives is not None:

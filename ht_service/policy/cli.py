@@ -99,6 +99,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     a.add_argument("--memory-size", type=int, help="at most this many training clips (slots)")
     a.add_argument("--loss", choices=["nce", "infonce"])
     a.add_argument(
+        "--in-batch-weight",
+        type=float,
+        help="weight of an extra in-batch cross-modal InfoNCE term (default 0: AVID's alone)",
+    )
+    a.add_argument(
         "--same-episode-negatives",
         type=float,
         help="share of negatives from the clip's own episode (default 0: AVID's uniform)",
@@ -210,7 +215,8 @@ def _pretrain_avid(args: argparse.Namespace) -> int:
              "memory_size": "memory_size", "loss": "loss", "cma_start_epoch": "cma_start_epoch",
              "clip_stride": "clip_stride", "retrieval_n": "retrieval_n",
              "val_fraction": "val_fraction", "frontend": "frontend_preset",
-             "same_episode_negatives": "same_episode_negatives"}  # fmt: skip
+             "same_episode_negatives": "same_episode_negatives",
+             "in_batch_weight": "in_batch_weight"}  # fmt: skip
     for arg, field in names.items():
         v = getattr(args, arg)
         if v is not None:

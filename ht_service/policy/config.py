@@ -351,6 +351,11 @@ class AvidConfig(_ConfigMixin):
     # sight and sound share over time (motion, contact) to tell clips apart
     same_episode_negatives: float = 0.0
     same_episode_gap_s: float = 1.0
+    # weight of an extra symmetric InfoNCE among the batch's current embeddings (0: AVID's
+    # memory-bank loss alone). A memory slot is refreshed once per epoch, so on a few hundred
+    # clips the bank lags the networks for many epochs; the in-batch term gives both networks
+    # a gradient from the first step
+    in_batch_weight: float = 0.0
     # cross-modal agreement (AVID-CMA): from epoch cma_start_epoch, add within-modal
     # discrimination of each clip's pos_k agreed neighbours (consensus of audio and video
     # similarity in the memory banks) against num_negatives_within negatives
@@ -399,6 +404,8 @@ class AvidConfig(_ConfigMixin):
             raise ValueError(f"clip_offsets must be increasing and end at or before 0: {offs}")
         if self.crop > self.resize_short:
             raise ValueError(f"crop ({self.crop}) must not exceed resize_short")
+        if self.in_batch_weight < 0:
+            raise ValueError(f"in_batch_weight must be >= 0, got {self.in_batch_weight!r}")
         if not 0.0 <= self.same_episode_negatives <= 1.0 or self.same_episode_gap_s < 0:
             raise ValueError("same_episode_negatives must be in [0, 1], same_episode_gap_s >= 0")
         if not 0.0 <= self.val_fraction < 1.0 or not 0.0 <= self.aug_p <= 1.0:
