@@ -216,6 +216,7 @@ class StreamClient:
         self.fatal_error: str | None = None
         self._lock = threading.Lock()
         self._connected = False
+        self._session_up_at = 0.0  # monotonic time the current session's welcome arrived
         self._closing = False
         self._seq = 0
         self._resent_upto = 0
@@ -437,6 +438,12 @@ class StreamClient:
             except Exception as exc:
                 log.warning("stream: connection lost or refused (%s: %s)", type(exc).__name__, exc)
             finally:
+                # A session that stayed up at least the longest backoff was healthy: its loss
+                # starts the backoff afresh (else every failover of a long-lived robot waited
+                # longer, up to backoff_max_s); one that failed sooner keeps backing off.
+                up_s = time.monotonic() - self._session_up_at
+                if self._connected and up_s >= self.backoff_max_s:
+                    backoff = self.backoff_initial_s
                 self._on_disconnect()
             with self._lock:
                 if self._closing:
@@ -522,8 +529,13 @@ class StreamClient:
                 for task in pending:
                     with contextlib.suppress(asyncio.CancelledError, Exception):
                         await task
-                for task in done:
-                    task.result()  # re-raise what ended the session
+                # Re-raise what ended the session, the receiver's first (it carries the close
+                # code); reading every finished task's exception keeps asyncio from logging
+                # "exception was never retrieved" when both ended together.
+                errors = [t.exception() for t in (receiver, sender) if t in done]
+                for exc in errors:
+                    if exc is not None:
+                        raise exc
         except Exception as exc:
             status = _refused_upgrade(exc)
             if status is not None:
@@ -605,6 +617,7 @@ class StreamClient:
                 self._reply_event.set()
                 expired = True
             self._connected = True
+            self._session_up_at = time.monotonic()
             self.stats.connects += 1
             reconnect = self.stats.connects > 1
         # In send order, so sample indices and frame times never go backwards.

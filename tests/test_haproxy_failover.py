@@ -9,6 +9,7 @@ answered; then the other one hangs and HAProxy's health checks must close its se
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
 import shutil
 import signal
@@ -73,6 +74,72 @@ def test_affinity_key_is_a_stable_header_value() -> None:
     c = StreamClient("ws://127.0.0.1:9/v1/stream", audio_rate_hz=16000, audio_channels=1,
                      audio_dtype="int16", camera_rate_hz=30.0)  # fmt: skip
     assert c.affinity_key.startswith("anon-") and len(c.affinity_key) == 5 + 32
+
+
+class _FlakyServer:
+    """A WebSocket server on 127.0.0.1 that welcomes each hello and closes the connection
+    `hold_s` later (a replica dying over and over); records when each connection came and went."""
+
+    def __init__(self, hold_s: float) -> None:
+        import asyncio
+        import threading
+
+        self.hold_s, self.events = hold_s, []  # ("open" | "close", monotonic time)
+        self.port = free_port()
+        self._loop = asyncio.new_event_loop()
+        started = threading.Event()
+
+        async def handler(ws) -> None:
+            from ht_service import wire
+
+            self.events.append(("open", time.monotonic()))
+            await ws.recv()  # hello
+            await ws.send(wire.pack({"type": "welcome", "protocol": 1, "session_id": "x"}))
+            await asyncio.sleep(self.hold_s)
+            self.events.append(("close", time.monotonic()))
+            await ws.close(1011, "dying")
+
+        async def main() -> None:
+            from websockets.asyncio.server import serve
+
+            self._stop = asyncio.Event()
+            async with serve(handler, "127.0.0.1", self.port):
+                started.set()
+                await self._stop.wait()
+
+        self._thread = threading.Thread(target=self._loop.run_until_complete, args=(main(),))
+        self._thread.start()
+        assert started.wait(10)
+
+    def gaps(self) -> list[float]:
+        """Seconds from each close to the next connection."""
+        ev = list(self.events)
+        return [b[1] - a[1] for a, b in itertools.pairwise(ev) if (a[0], b[0]) == ("close", "open")]
+
+    def stop(self) -> None:
+        self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(10)
+
+
+def test_backoff_starts_afresh_after_a_healthy_session() -> None:
+    """A robot that fails over again and again reconnects at once each time its session had
+    been healthy; a server that drops sessions at once still gets an exponential backoff."""
+    for hold_s, expect_fast in ((0.5, True), (0.02, False)):
+        server = _FlakyServer(hold_s)
+        client = StreamClient(
+            f"ws://127.0.0.1:{server.port}/v1/stream", audio_rate_hz=16000, audio_channels=1,
+            audio_dtype="int16", camera_rate_hz=30.0, backoff_initial_s=0.05, backoff_max_s=0.4,
+        ).start()  # fmt: skip
+        try:
+            _until(lambda s=server: len(s.gaps()) >= 6, 15, "6 reconnects")
+        finally:
+            client.close()
+            server.stop()
+        gaps = server.gaps()[:6]
+        if expect_fast:  # each healthy session's loss: 50 ms (+20 % jitter) and the handshake
+            assert max(gaps) < 0.25, gaps
+        else:  # 0.05, 0.1, 0.2, 0.4, 0.4, ...: the backoff grows to its maximum
+            assert gaps[-1] >= 0.35 and gaps[-1] > 3 * gaps[0], gaps
 
 
 @needs_haproxy
