@@ -237,3 +237,37 @@ def test_two_sessions_share_encoder_calls_and_get_the_unbatched_chunks(reader) -
             np.testing.assert_allclose(a["actions"], b["actions"], rtol=1e-5, atol=1e-7)
     # the two robots' streams differ, so a mix-up between batch rows would show
     assert not np.allclose(batched[0][-1]["actions"], batched[1][-1]["actions"])
+
+
+def test_a_dynamically_quantised_graph_is_never_batched_across_sessions(tmp_path, reader) -> None:
+    # dynamic quantisation computes a call's activation ranges over all its rows, so one
+    # robot's observation would change another's actions; such graphs run a row per call
+    from ht_service.quantize import quantize_bundle
+    from ht_service.server.batching import compute_chunks
+
+    eps = write_synthetic_dataset(tmp_path / "eps", 2, seed=7)
+    dynamic = dict.fromkeys(("vision", "audio", "fusion"), "dynamic")
+    q = BundlePolicy(
+        quantize_bundle(
+            DEFAULT_BUNDLE_DIR, tmp_path / "q", mode="int8", calibration_episodes=eps,
+            schemes=dynamic, n_eval=4,
+        ),
+        threads=1,
+    )  # fmt: skip
+    streams = [_stream(reader, 60, seed=21), _stream(reader, 60, seed=22)]
+
+    def fed(events):
+        s, _, _ = _run_session(q, events, "request", 2, frame_skip=False)
+        return s
+
+    together = compute_chunks([fed(ev).plan_chunk(1.9) for ev in streams])
+    alone = [compute_chunks([fed(ev).plan_chunk(1.9)])[0] for ev in streams]
+    for a, b in zip(together, alone, strict=True):
+        np.testing.assert_array_equal(a.actions, b.actions)
+    # the rule matters: the same two rows in one head call come out otherwise
+    fe = np.stack([np.stack([f.emb for f in fed(ev).plan_chunk(1.9).chosen]) for ev in streams])
+    fe[1] *= 4.0
+    ae = np.ones((2, q.audio_dim), np.float32)
+    one_call = q.head_normalized(fe, ae)
+    per_row = np.concatenate([q.head_normalized(fe[i : i + 1], ae[i : i + 1]) for i in range(2)])
+    assert np.abs(one_call - per_row).max() > 1e-6

@@ -7,7 +7,10 @@ need and one fusion-head call; :func:`encode_frames` encodes several sessions' n
 vision-encoder call. One session's chunk alone goes through the same code (a batch of one), so
 batching changes which rows share a call, never what a row computes: the graphs have a dynamic
 batch dimension (ht_service/export.py) and every row is computed on its own (eval-mode
-normalisation, no cross-row operator), equal to the unbatched result within float rounding.
+normalisation, no cross-row operator), equal to the unbatched result within float rounding. A
+graph quantised *dynamically* (``ht_service.quantize``: activation ranges computed per call, the
+int8 fusion head by default) is the exception, as a row's range would then depend on the other
+rows of its call: such a graph runs one row per call (:func:`rows_per_call`).
 
 The pool (``InferencePool.run_batched``) forms the batches: a job takes every item of its kind
 waiting, at most ``HT_BATCH_MAX``, and waits up to ``HT_BATCH_WAIT_MS`` for more only while the
@@ -37,6 +40,13 @@ if TYPE_CHECKING:
     from ht_service.server.session import ChunkPlan, FrameEntry, StreamSession, TickResult
 
 __all__ = ["Batching", "compute_chunks", "encode_frames", "for_state"]
+
+
+def rows_per_call(policy: Any, role: str, max_rows: int | None) -> int | None:
+    """How many rows one call of graph ``role`` may hold: ``max_rows`` (None: all), or 1 for a
+    dynamically quantised graph, whose per-call activation ranges couple the rows of a call."""
+    graphs = (policy.manifest.get("precision") or {}).get("graphs") or {}
+    return 1 if (graphs.get(role) or {}).get("scheme") == "dynamic" else max_rows
 
 
 def _run_rows(
@@ -122,7 +132,7 @@ def _encode_frames(
             policy.embed_frames,
             np.stack(images),
             [gi for gi, _ in rows],
-            max_rows,
+            rows_per_call(policy, "vision", max_rows),
             "vision",
             metrics,
             sessions,
@@ -177,7 +187,7 @@ def compute_chunks(
             policy.embed_audio,
             np.concatenate([plans[i].spec for i in heard]),  # type: ignore[misc]
             heard,
-            max_rows,
+            rows_per_call(policy, "audio", max_rows),
             "audio",
             metrics,
             sessions,
@@ -228,7 +238,8 @@ def _head(policy: Any, plans: Sequence[ChunkPlan], max_rows: int | None) -> Any:
     audio_emb = None
     if policy.uses_audio:
         audio_emb = np.concatenate([p.audio_emb for p in plans])  # type: ignore[misc]
-    step = max(1, int(max_rows)) if max_rows else len(plans)
+    per_call = rows_per_call(policy, "fusion", max_rows)
+    step = max(1, int(per_call)) if per_call else len(plans)
     return np.concatenate(
         [
             policy.head(
