@@ -140,7 +140,7 @@ def _add_quantize_options(p: argparse.ArgumentParser, in_export: bool) -> None:
     )
     p.add_argument(
         "--schemes",
-        help="int8 scheme per graph, e.g. vision=static,audio=static,fusion=dynamic (the "
+        help="int8 scheme per graph, e.g. vision=static,audio=static,fusion=static (the "
         "default); a scheme is static, dynamic or float",
     )
     p.add_argument("--n-calibration", type=int, default=64, help="calibration observations")
@@ -307,6 +307,14 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--tol", type=float, default=1e-4, help="max abs action difference allowed")
     p.add_argument("--force", action="store_true", help="replace an existing bundle folder")
+    p.add_argument(
+        "--quantize",
+        choices=("int8", "fp16"),
+        help="also write a reduced-precision copy (the float bundle stays as well, and stays "
+        "the one to serve unless its accuracy report says otherwise; docs/bundle.md)",
+    )
+    p.add_argument("--quantized-out", help="folder for that copy (default: OUT-int8 / OUT-fp16)")
+    _add_quantize_options(p, in_export=True)
     p.set_defaults(func=_cmd_export)
 
     b = subparsers.add_parser("bundle", help="bundle tools")
@@ -316,6 +324,16 @@ def register(subparsers: Any) -> None:
     v.add_argument("--json", action="store_true")
     v.add_argument("--no-graphs", action="store_true", help="skip loading the ONNX graphs")
     v.set_defaults(func=_cmd_verify)
+    q = bsub.add_parser(
+        "quantize",
+        help="write an int8 or fp16 copy of a float bundle, with its accuracy report",
+    )
+    q.add_argument("bundle", help="the float32 bundle")
+    q.add_argument("--out", required=True, help="bundle folder to write")
+    q.add_argument("--mode", dest="quantize", choices=("int8", "fp16"), default="int8")
+    q.add_argument("--force", action="store_true", help="replace an existing bundle folder")
+    _add_quantize_options(q, in_export=False)
+    q.set_defaults(func=_cmd_quantize)
     d = bsub.add_parser(
         "build-default",
         help="rebuild ht_service/data/default_bundle (synthetic data, tiny model, brief training)",
@@ -349,24 +367,6 @@ def register(subparsers: Any) -> None:
     s.add_argument("--json", metavar="PATH", help="write the result JSON ('-' for stdout)")
     s.add_argument("--csv", metavar="PATH", help="write the per-step CSV")
     s.add_argument("--episodes-csv", metavar="PATH", help="write the per-episode CSV")
-    p.add_argument(
-        "--quantize",
-        choices=("int8", "fp16"),
-        help="also write a reduced-precision copy (the float bundle stays as well, and stays "
-        "the one to serve unless its accuracy report says otherwise; docs/bundle.md)",
-    )
-    p.add_argument("--quantized-out", help="folder for that copy (default: OUT-int8 / OUT-fp16)")
-    _add_quantize_options(p, in_export=True)
     s.add_argument("--no-steps", action="store_true", help="leave per-step rows out of the JSON")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=_cmd_score)
-    q = bsub.add_parser(
-        "quantize",
-        help="write an int8 or fp16 copy of a float bundle, with its accuracy report",
-    )
-    q.add_argument("bundle", help="the float32 bundle")
-    q.add_argument("--out", required=True, help="bundle folder to write")
-    q.add_argument("--mode", dest="quantize", choices=("int8", "fp16"), default="int8")
-    q.add_argument("--force", action="store_true", help="replace an existing bundle folder")
-    _add_quantize_options(q, in_export=False)
-    q.set_defaults(func=_cmd_quantize)

@@ -12,12 +12,16 @@ Schemes (ONNX Runtime, ``onnxruntime.quantization``; see docs/bundle.md "Precisi
 - ``static``: ``quantize_static`` in QDQ format, weights int8 per output channel, activations
   uint8 with ranges calibrated (min/max) on observations from episode files passed through the
   bundle's own preprocessing (JPEG decode, crop, the Rust frontend with the bundle's
-  normalisation). The default for the convolutional encoders (ResNet-18 vision, the audio CNN):
-  ONNX Runtime's guidance is static quantisation for CNNs, and dynamic quantisation of a Conv
-  becomes ``ConvInteger`` with the activation's range computed on every call;
-- ``dynamic``: ``quantize_dynamic``, weights int8, activation ranges computed at run time. The
-  default for the transformer fusion head (ONNX Runtime's guidance for transformers: its
-  MatMuls see one token set per call, and its activations' ranges vary with the observation);
+  normalisation); the fusion head is calibrated on the float encoders' embeddings of them. The
+  default for every graph. For the convolutional encoders (ResNet-18 vision, the audio CNN) it
+  is ONNX Runtime's guidance and the only fast choice (a dynamically quantised Conv becomes
+  ``ConvInteger``, several times slower than float32 here). For the transformer head ONNX
+  Runtime advises dynamic quantisation; static is used because its output does not depend on the
+  batch (a dynamic graph computes each activation's range over the whole batch of a call: the
+  server runs such a graph one row per call, without cross-session batching, and scoring results
+  would depend on the batch size), at an accuracy within about 10 % of dynamic's on the trained
+  paper-size model (docs/serving.md);
+- ``dynamic``: ``quantize_dynamic``, weights int8, activation ranges computed at run time;
 - ``float``: the graph is copied unchanged.
 
 ``python -m ht_service.bench precision`` times each graph in both schemes side by side.
@@ -71,7 +75,7 @@ __all__ = [
 
 MODES = ("int8", "fp16")
 SCHEMES = ("static", "dynamic", "float")
-DEFAULT_INT8_SCHEMES: dict[str, str] = {"vision": "static", "audio": "static", "fusion": "dynamic"}
+DEFAULT_INT8_SCHEMES: dict[str, str] = {"vision": "static", "audio": "static", "fusion": "static"}
 ACCURACY_NAME = "accuracy.json"
 ACTION_UNITS = ("m", "m", "m", "rad", "rad", "rad")
 

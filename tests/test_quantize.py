@@ -59,7 +59,7 @@ def test_int8_bundle_records_its_precision_and_calibration(int8: Path, episodes)
     p = m["precision"]
     assert p["mode"] == "int8"
     assert {r: g["scheme"] for r, g in p["graphs"].items()} == {
-        "vision": "static", "audio": "static", "fusion": "dynamic",
+        "vision": "static", "audio": "static", "fusion": "static",
     }  # fmt: skip
     # three calibration episodes, the fourth held out for the report (never both)
     assert [e["name"] for e in p["calibration"]["episodes"]] == [e.name for e in episodes[:3]]
@@ -67,10 +67,10 @@ def test_int8_bundle_records_its_precision_and_calibration(int8: Path, episodes)
     assert [e["name"] for e in p["eval_episodes"]] == [episodes[3].name]
     assert p["calibration"]["observations"] == 16
     assert p["source_bundle_id"] == BundlePolicy(DEFAULT_BUNDLE_DIR).bundle_id
-    # the graphs really are quantised: QDQ pairs in the encoders, integer MatMuls in the head
-    assert {"QuantizeLinear", "DequantizeLinear"} <= _op_types(int8 / "vision.onnx")
-    assert {"QuantizeLinear", "DequantizeLinear"} <= _op_types(int8 / "audio.onnx")
-    assert "MatMulInteger" in _op_types(int8 / "fusion.onnx")
+    # the graphs really are quantised: QDQ pairs in all three
+    for graph in ("vision", "audio", "fusion"):
+        assert {"QuantizeLinear", "DequantizeLinear"} <= _op_types(int8 / f"{graph}.onnx")
+    assert p["graphs"]["fusion"]["calibration_inputs"] == 16  # the float encoders' embeddings
     assert (int8 / "vision.onnx").stat().st_size < 0.6 * (
         DEFAULT_BUNDLE_DIR / "vision.onnx"
     ).stat().st_size
@@ -170,13 +170,16 @@ def rc_of_cli_with_bad_schemes(tmp_path: Path, episodes) -> int:
 def test_schemes_per_graph_and_a_float_copy(tmp_path: Path, episodes) -> None:
     out = quantize_bundle(
         DEFAULT_BUNDLE_DIR, tmp_path / "mixed", calibration_episodes=episodes, n_calibration=8,
-        n_eval=4, schemes={"vision": "dynamic", "audio": "float", "fusion": "static"},
+        n_eval=4, schemes={"vision": "dynamic", "audio": "float", "fusion": "dynamic"},
     )  # fmt: skip
     assert sha256_file(out / "audio.onnx") == sha256_file(DEFAULT_BUNDLE_DIR / "audio.onnx")
     assert "ConvInteger" in _op_types(out / "vision.onnx")  # dynamic Conv
-    assert "QuantizeLinear" in _op_types(out / "fusion.onnx")  # static head, calibrated on
-    # the float encoders' embeddings of the calibration observations
-    assert load_manifest(out)["precision"]["graphs"]["fusion"]["calibration_inputs"] == 8
+    assert "MatMulInteger" in _op_types(out / "fusion.onnx")  # dynamic head
+    graphs = load_manifest(out)["precision"]["graphs"]
+    assert graphs["fusion"] == {
+        "scheme": "dynamic", "weights": "int8", "activations": "dynamic uint8",
+    }  # fmt: skip
+    assert graphs["audio"] == {"scheme": "float"}
 
 
 def test_ht_export_quantize_on_a_run(tmp_path: Path, episodes) -> None:
@@ -203,3 +206,57 @@ def test_ht_export_quantize_on_a_run(tmp_path: Path, episodes) -> None:
     p = q.manifest["precision"]
     assert [e["name"] for e in p["calibration"]["episodes"]] == split["train"]
     assert [e["name"] for e in p["eval_episodes"]] == split["val"]
+
+
+def test_closed_loop_comparison_runs_both_bundles_on_the_same_seeds(tmp_path, int8) -> None:
+    """`ht evidence precision`'s stage, tiny: 2 short rollouts per bundle through real servers."""
+    pytest.importorskip("mujoco")
+    from ht_service.evidence.pipeline import read_jsonl
+    from ht_service.evidence.precision import PRECISION_JSONL, compare_precision
+
+    out = tmp_path / "prec"
+    s = compare_precision(
+        DEFAULT_BUNDLE_DIR, int8, out, task="spatula", rollouts=2, duration_s=0.6,
+        render=(48, 64),
+    )  # fmt: skip
+    rows = read_jsonl(out / PRECISION_JSONL)
+    assert sorted((r["label"], r["rollout_seed"]) for r in rows) == [
+        ("float32", 10_000), ("float32", 10_001), ("int8", 10_000), ("int8", 10_001),
+    ]  # fmt: skip
+    for label in ("float32", "int8"):
+        mine = [r for r in rows if r["label"] == label]
+        assert s["rates"][label]["rollouts"] == 2
+        assert s["rates"][label]["successes"] == sum(r["success"] for r in mine)
+        assert all(r["steps"] and r["steps"] > 0 for r in mine)
+    assert s["paired"]["seeds"] == 2
+    assert sum(v for k, v in s["paired"].items() if k != "seeds") == 2
+    assert json.loads((out / "precision.json").read_text())["rates"] == s["rates"]
+    # resumable: a second call finds every rollout done and runs none
+    compare_precision(
+        DEFAULT_BUNDLE_DIR, int8, out, task="spatula", rollouts=2, duration_s=0.6,
+        render=(48, 64),
+    )  # fmt: skip
+    assert len(read_jsonl(out / PRECISION_JSONL)) == 4
+    with pytest.raises(ValueError, match="float32"):
+        compare_precision(int8, int8, out, rollouts=1)
+
+
+def test_static_head_answers_a_row_alike_alone_or_batched(int8: Path, tmp_path, episodes) -> None:
+    """Why the head is static by default: the server batches chunks of different sessions."""
+    dyn = quantize_bundle(
+        DEFAULT_BUNDLE_DIR, tmp_path / "dyn", calibration_episodes=episodes, n_calibration=8,
+        n_eval=4, schemes={"fusion": "dynamic"},
+    )  # fmt: skip
+    rng = np.random.default_rng(3)
+    ref = BundlePolicy(DEFAULT_BUNDLE_DIR)
+    fe = rng.normal(0, 1, (2, 4, ref.vision_dim)).astype(np.float32)
+    fe[1] *= 8  # a second session whose embeddings span a wider range
+    ae = rng.normal(0, 1, (2, ref.audio_dim)).astype(np.float32)
+    spread = {}
+    for name, path in (("static", int8), ("dynamic", dyn)):
+        p = BundlePolicy(path)
+        alone = p.head_normalized(fe[:1], ae[:1])[0]
+        batched = p.head_normalized(fe, ae)[0]
+        spread[name] = float(np.max(np.abs(alone - batched)))
+    assert spread["static"] < 1e-5
+    assert spread["dynamic"] > 100 * max(spread["static"], 1e-7)

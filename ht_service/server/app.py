@@ -427,6 +427,7 @@ def create_app(
                 "infer_workers": state.infer_workers,
                 "ort_threads": state.ort_threads,
                 "keep_warm": settings.keep_warm,
+                "device": settings.device,
             },
         }
         return out
