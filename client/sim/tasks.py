@@ -513,7 +513,7 @@ class SpoonTask(Task):
     bottom, drag it through the heap, tip it back and lift the grains out."""
 
     name = "spoon"
-    max_duration_s = 16.0
+    max_duration_s = 18.0  # the deepest bowl with the slowest demonstrator takes 16 s
     force_limit_n = 50.0
     depth_range = (0.045, 0.10)  # bowl depth below the rim (hidden), m
     center = (0.55, 0.0)
@@ -621,7 +621,7 @@ class SpoonTask(Task):
         metal = 'rgba="0.78 0.78 0.8 1" friction="0.5 0.005 0.002" priority="1" condim="6"'
         return (
             # the handle the hand grips (tool contract: a bar through z 0.085-0.11 m)
-            f'<geom name="handle" type="capsule" fromto="0 0 0.07 0 0 {L - h:.4f}" size="0.006" '
+            f'<geom name="handle" type="capsule" fromto="0 0 0.07 0 0 {L - h:.4f}" size="0.008" '
             f'rgba="{rgba}" contype="0" conaffinity="0"/>'
             f'<geom name="scoop" type="box" size="{hx} {hy} {hz}" pos="{hx} 0 {L + hz:.4f}" '
             f"{metal}/>"
