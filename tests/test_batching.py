@@ -271,3 +271,57 @@ def test_a_dynamically_quantised_graph_is_never_batched_across_sessions(tmp_path
     one_call = q.head_normalized(fe, ae)
     per_row = np.concatenate([q.head_normalized(fe[i : i + 1], ae[i : i + 1]) for i in range(2)])
     assert np.abs(one_call - per_row).max() > 1e-6
+
+
+def test_pool_runs_chunk_batches_before_frame_batches_and_bounds_their_size() -> None:
+    import threading
+
+    from ht_service.server.metrics import Metrics
+    from ht_service.server.pool import BatchSpec, InferencePool
+
+    pool = InferencePool(1, 64, Metrics())
+    ran: list[tuple[str, list]] = []
+
+    def chunks(items, deliver):
+        ran.append(("chunk", list(items)))
+        return [ValueError(f"bad {i}") if i == 13 else i * 10 for i in items]
+
+    def frames(items, deliver):
+        ran.append(("frames", list(items)))
+        return list(items)
+
+    chunk_spec = BatchSpec("chunk", chunks, max_items=2, wait_s=0.0, contributors=lambda: 9)
+    frame_spec = BatchSpec("frames", frames, max_items=8, wait_s=0.0, contributors=lambda: 9)
+    gate = threading.Event()
+
+    async def main():
+        busy = asyncio.ensure_future(pool.run("act", gate.wait, 5.0))  # holds the one worker
+        await asyncio.sleep(0.05)
+        f = [
+            asyncio.ensure_future(pool.run_batched("frames", frame_spec, i, priority=1))
+            for i in (1, 2)
+        ]
+        await asyncio.sleep(0.01)
+        c = [
+            asyncio.ensure_future(pool.run_batched("act", chunk_spec, i))
+            for i in (11, 12, 13, 14, 15)
+        ]
+        await asyncio.sleep(0.05)
+        gate.set()
+        await busy
+        got_c = await asyncio.gather(*c, return_exceptions=True)
+        got_f = await asyncio.gather(*f)
+        return got_c, got_f
+
+    try:
+        got_c, got_f = asyncio.run(main())
+    finally:
+        pool.shutdown()
+    # the frames were queued first, yet every chunk batch ran before them, at most 2 at a time
+    assert ran == [
+        ("chunk", [11, 12]), ("chunk", [13, 14]), ("chunk", [15]), ("frames", [1, 2])
+    ]  # fmt: skip
+    assert [r.value for r in got_f] == [1, 2] and {r.batch for r in got_f} == {2}
+    assert got_c[0].value == 110 and got_c[1].value == 120 and got_c[4].value == 150
+    assert isinstance(got_c[2], ValueError) and got_c[3].value == 140  # fails alone
+    assert [r.batch for r in (got_c[0], got_c[3], got_c[4])] == [2, 2, 1]
