@@ -287,12 +287,12 @@ class StreamSession:
             if period <= 0 or spread > REQUEST_JITTER_FRAMES / self.hello.camera_rate_hz:
                 return None
             base = self._requests[-1]
-            tol = spread + 1e-3
+            tol = spread
         # a chunk later than this selects no frame held now (its frames are all newer)
         last = newest_t + span + 2 * period
         n = int(np.clip(np.floor((last - base) / period) + 1, 0, 4096))
         times = base + period * np.arange(n, dtype=np.float64)
-        if tol > 0:
+        if tol > 1e-9:
             times = np.concatenate([times - tol, times, times + tol])
         return times
 
