@@ -79,7 +79,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     pr.add_argument("--bundle", required=True, help="the float32 bundle")
     pr.add_argument("--quantized", required=True, help="its copy from `ht bundle quantize`")
     pr.add_argument("--out", required=True, help="folder for precision.jsonl / precision.json")
-    pr.add_argument("--task", choices=("spatula", "spoon"), default="spatula")
+    pr.add_argument("--task", default="spatula", help="a simulator task (as `ht sim eval`)")
     pr.add_argument("--setting", choices=("train", "test"), default="train")
     pr.add_argument("--rollouts", type=int, default=10, help="rollouts per bundle")
     pr.add_argument("--first-seed", type=int, default=10_000)
