@@ -24,7 +24,7 @@ cd "$(dirname "$0")/.."
 OUT="${OUT:-$(mktemp -d -t ht-gpu-bench-XXXXXX)}"
 mkdir -p "$OUT"
 ROBOTS="${GPU_BENCH_ROBOTS:-1,2,4,8,16}"
-DURATION="${GPU_BENCH_DURATION:-10}"
+DURATION="${GPU_BENCH_DURATION:-6}"
 PY="${PYTHON:-python3}"
 log() { echo "[gpu-serve-bench $(date -u +%H:%M:%S)] $*" >&2; }
 
@@ -57,11 +57,11 @@ trap 'kill "$SMI" 2>/dev/null || true' EXIT
 
 CACHE="$OUT/cache"
 log "precision bench (per encoder call, CPU fp32 vs GPU fp32 / fp16)"
-timeout 150 "$PY" -m ht_service.bench precision --json --device cuda --cache "$CACHE" \
+timeout 180 "$PY" -m ht_service.bench precision --json --device cuda --cache "$CACHE" \
   > "$OUT/precision.json" || log "precision bench failed (rc $?); continuing"
 
 log "serving bench on cuda: robots $ROBOTS, $DURATION s each, fp32 and fp16, batching off/on"
-HT_DEVICE=cuda HT_KEEP_WARM=off timeout 300 "$PY" -m ht_service.bench serve --json --parts d \
+HT_DEVICE=cuda HT_KEEP_WARM=off timeout 240 "$PY" -m ht_service.bench serve --json --parts d \
   --robots "$ROBOTS" --duration "$DURATION" --precision float,fp16 --batching off,on \
   --cache "$CACHE" > "$OUT/serve.json" \
   || { log "--precision float,fp16 failed; rerunning with the float bundle only";
