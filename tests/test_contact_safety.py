@@ -26,8 +26,10 @@ NO_CONTACT_LIMITS = SafetyConfig().without_contact_limits()
 
 
 # The stated first-impact allowance per case (docs/client.md, "Contact"), newtons over the limit.
+# At 2 mm/step the impact is the momentum of the FR3's effective mass at the tool stopped within a
+# physics step or two: 61.5 N (59 N with the earlier capsule arm's made-up link masses).
 IMPACT_ALLOWANCE_N = {
-    "press 2 mm/step": LIMIT_N,
+    "press 2 mm/step": 1.2 * LIMIT_N,
     "press 10 mm/step": 6 * LIMIT_N,
     "wall 2 mm/step": 0.5 * LIMIT_N,
     "wall 10 mm/step": 5 * LIMIT_N,

@@ -305,3 +305,80 @@ def scene_xml(
 <contact>{parts["contact"]}{contact_xml}</contact>
 {fr3_actuator_xml()}
 </mujoco>"""
+
+
+def render_bench(task_name: str = "spatula", size: tuple[int, int] = (480, 640), frames: int = 20):
+    """ms per rendered frame of a task's start scene with the links drawn by their collision
+    meshes (the default) and by the model's full visual meshes, alternating in one process."""
+    import time
+
+    import mujoco
+
+    from client.sim import tasks
+
+    captured: dict = {}
+    real = tasks.scene_xml
+
+    def capture(**kwargs):
+        captured.update(kwargs)
+        return real(**kwargs)
+
+    tasks.scene_xml = capture
+    try:
+        task = tasks.make_task(task_name, render_size=None)
+        task.reset(0)
+        q = task.sim.q
+        task.close()
+    finally:
+        tasks.scene_xml = real
+    h, w = size
+    kwargs = dict(captured, render_height=h, render_width=w)
+    best = {"collision": float("inf"), "full": float("inf")}
+    for _ in range(3):
+        for visual in best:
+            model = mujoco.MjModel.from_xml_string(scene_xml(**kwargs, arm_visual=visual))
+            data = mujoco.MjData(model)
+            data.qpos[:7] = q
+            mujoco.mj_forward(model, data)
+            renderer = mujoco.Renderer(model, h, w)
+            renderer.update_scene(data, camera="main")
+            renderer.render()
+            t0 = time.perf_counter()
+            for _ in range(frames):
+                renderer.update_scene(data, camera="main")
+                renderer.render()
+            best[visual] = min(best[visual], 1000 * (time.perf_counter() - t0) / frames)
+            renderer.close()
+    return {
+        "task": task_name,
+        "render": f"{h}x{w}",
+        "ms_per_frame_collision_meshes": round(best["collision"], 2),
+        "ms_per_frame_full_meshes": round(best["full"], 2),
+        "ratio_full_to_collision": round(best["full"] / best["collision"], 1),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m client.sim.mjcf [--task T] [--render HxW] [--json]`: `render_bench`."""
+    import argparse
+    import json
+
+    parser = argparse.ArgumentParser(prog="python -m client.sim.mjcf")
+    parser.add_argument("--task", default="spatula")
+    parser.add_argument("--render", default="480x640", help="HEIGHTxWIDTH")
+    parser.add_argument("--frames", type=int, default=20)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    try:
+        h, w = (int(v) for v in args.render.lower().split("x"))
+    except ValueError:
+        parser.error(f"--render must be HEIGHTxWIDTH, got {args.render!r}")
+    if h <= 0 or w <= 0 or args.frames <= 0:
+        parser.error("--render and --frames must be positive")
+    out = render_bench(args.task, (h, w), args.frames)
+    print(json.dumps(out) if args.json else "\n".join(f"{k}: {v}" for k, v in out.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
