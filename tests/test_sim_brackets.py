@@ -14,41 +14,46 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "osmesa")  # before MuJoCo is first imported
 pytest.importorskip("mujoco")
 
-N = 6
+# Episodes per check: the spoon's grains make its episodes several times dearer than the others'.
+N = {"spatula": 6, "spoon": 3, "zipper": 6}
 
 
-@pytest.mark.parametrize(("name", "setting"), [("spatula", "train"), ("spoon", "test")])
+@pytest.mark.parametrize(
+    ("name", "setting"), [("spatula", "train"), ("spoon", "test"), ("zipper", "test")]
+)
 def test_audio_only_oracle_succeeds_often(name, setting):
     from client.sim.brackets import run_bracket_episode
     from client.sim.tasks import make_task
 
+    n = N[name]
     task = make_task(name, render_size=None)
     try:
-        results = [run_bracket_episode(task, s, setting, "oracle") for s in range(N)]
+        results = [run_bracket_episode(task, s, setting, "oracle") for s in range(n)]
     finally:
         task.close()
     ok = sum(r.success for r in results)
-    assert ok >= N - 1, [r.to_dict() for r in results if not r.success]
+    assert ok >= n - 1, [r.to_dict() for r in results if not r.success]
     heard = [r for r in results if r.metrics["belief_z"] is not None]
     assert all(abs(r.metrics["belief_z"] - r.metrics["true_z"]) < 0.001 for r in heard)
 
 
 @pytest.mark.parametrize("guess", ["mid", "lowest"])
-@pytest.mark.parametrize("name", ["spatula", "spoon"])
+@pytest.mark.parametrize("name", ["spatula", "spoon", "zipper"])
 def test_blind_guess_mostly_fails(name, guess):
     from client.sim.brackets import height_range, run_bracket_episode
     from client.sim.tasks import make_task
 
+    n = N[name]
     task = make_task(name, render_size=None)
     try:
         task.reset(0)
         z = None if guess == "mid" else height_range(task)[0]  # push down to the lowest surface
         results = [
-            run_bracket_episode(task, s, "train", "blind", blind_guess_z=z) for s in range(N)
+            run_bracket_episode(task, s, "train", "blind", blind_guess_z=z) for s in range(n)
         ]
     finally:
         task.close()
-    assert sum(r.success for r in results) <= N // 3, [r.to_dict() for r in results]
+    assert sum(r.success for r in results) <= n // 3, [r.to_dict() for r in results]
 
 
 def test_bracket_arguments_are_checked():
