@@ -144,6 +144,17 @@ def test_encoder_loads_into_avid_and_frozen_audio(run, episodes: Path, tmp_path:
     m = json.loads((bundle / "manifest.json").read_text())
     assert m["weights"]["audio"]["origin"] == "avid_in_domain"
     assert rec["run_id"] in m["weights"]["audio"]["label"]
+    # and so does the server's /v1/model (real uvicorn on 127.0.0.1)
+    import httpx
+    from live_service import Uvicorn, free_port
+
+    srv = Uvicorn(bundle, free_port()).start()
+    try:
+        model = httpx.get(srv.url + "/v1/model", timeout=10).json()
+    finally:
+        srv.stop()
+    assert model["weights"]["audio"]["run_id"] == rec["run_id"]
+    assert model["weights"]["vision"]["origin"] == "random"
 
 
 def test_resume_matches_an_uninterrupted_run(run, episodes: Path, tmp_path: Path) -> None:
