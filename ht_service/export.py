@@ -34,6 +34,7 @@ from ht_service.bundle import (
     sha256_file,
     verify_bundle,
 )
+from ht_service.policy.provenance import manifest_weights
 
 log = logging.getLogger(__name__)
 
@@ -403,6 +404,8 @@ def export_bundle(
             "files": files,
             "graphs": graphs,
         }
+        # where each encoder's weights came from (the run's record; docs/training.md)
+        manifest["weights"] = manifest_weights(manifest)
         (tmp / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
         report = verify_bundle(tmp, check_graphs=True)
         if not report.ok:
