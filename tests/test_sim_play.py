@@ -8,10 +8,10 @@ import json
 import numpy as np
 import pytest
 
-pytest.importorskip("mujoco")
-
 
 def test_play_episode_touches_and_records(tmp_path) -> None:
+    # MuJoCo inside the test: its GL libraries loaded before torch's crash it
+    pytest.importorskip("mujoco")
     from client.sim.play import PlayConfig, run_play_episode
     from client.sim.tasks import make_task
     from ht_service.episodes import EpisodeReader, validate_folder
