@@ -367,7 +367,8 @@ def test_recorded_actions_are_what_the_safety_layer_executed(tmp_path, monkeypat
 
     monkeypatch.setattr(expert_mod, "make_expert", greedy_expert)
     monkeypatch.setattr(runner_mod, "make_safety", watched_safety)
-    task = make_task("spoon", render_size=(48, 64))
+    # spatula: with the spoon's and the zipper's contacts the 10x steps reach the contact limit
+    task = make_task("spatula", render_size=(48, 64))
     try:
         r = run_expert_episode(task, 5, out_path=tmp_path / "ep.h5", tail_s=0.1)
     finally:
