@@ -48,12 +48,19 @@ def test_blind_guess_mostly_fails(name, guess):
     try:
         task.reset(0)
         z = None if guess == "mid" else height_range(task)[0]  # push down to the lowest surface
+        # Pushing down to the lowest surface has pressed (or not) by 7 s; success needs the peak
+        # force to stay under the task's limit, so an episode over it by then cannot succeed.
+        duration = None if guess == "mid" else 7.0
         results = [
-            run_bracket_episode(task, s, "train", "blind", blind_guess_z=z) for s in range(n)
+            run_bracket_episode(task, s, "train", "blind", blind_guess_z=z, duration_s=duration)
+            for s in range(n)
         ]
     finally:
         task.close()
     assert sum(r.success for r in results) <= n // 3, [r.to_dict() for r in results]
+    if guess == "lowest":
+        over = [r.metrics["peak_force_n"] > task.force_limit_n for r in results]
+        assert sum(over) >= n - n // 3, [r.to_dict() for r in results]
 
 
 def test_bracket_arguments_are_checked():
