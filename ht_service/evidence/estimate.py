@@ -21,12 +21,14 @@ from typing import Any
 
 import numpy as np
 
+from client.sim.tasks import TASKS
 from ht_service.evidence.pipeline import Pipeline, read_jsonl
 from ht_service.evidence.presets import Preset
 
 __all__ = ["TASK_LIMIT_S", "estimate", "unit_costs"]
 
-TASK_LIMIT_S = {"spatula": 14.0, "spoon": 14.0}  # client/sim/tasks.py max_duration_s
+# Each task's own time limit (client.sim.tasks imports no MuJoCo at module level).
+TASK_LIMIT_S = {name: float(cls.max_duration_s) for name, cls in TASKS.items()}
 TINY_DEFAULT_EPOCHS, PAPER_DEFAULT_EPOCHS = 10, 100
 VAL_FRACTION = 0.2
 
@@ -167,7 +169,7 @@ def estimate(
             byola_s += u["byola_startup_s"] + u["byola_s_per_window_epoch"] * windows * byola_epochs
     keys = pipe.eval_keys()
     bundles = {k.run for k in keys}
-    sim_s = sum(target.duration_s or TASK_LIMIT_S.get(k.task, 14.0) for k in keys)
+    sim_s = sum(target.duration_s or TASK_LIMIT_S[k.task] for k in keys)
     eval_s = len(bundles) * u["serve_start_s"] + sim_s * u["rollout_s_per_sim_s"]
     export_s = len(items) * u["export_s"]
     tsne_s = len(pipe.tasks) * u["tsne_s"]

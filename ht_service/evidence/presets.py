@@ -23,9 +23,11 @@ __all__ = ["BASE_VARIANTS", "PRESETS", "PRETRAINED_VARIANTS", "Preset", "get_pre
 BASE_VARIANTS = ("vision_only", "scratch", "byola", "mlp_fusion")
 PRETRAINED_VARIANTS = ("avid", "frozen_audio")
 
-# The paper's demonstration counts: flipping 40, scooping 60, zipping 50. The simulated tasks
-# are patterned on the first two (docs/sim.md); a third simulated task would take 50.
-PAPER_DEMOS = {"spatula": 40, "spoon": 60}
+# The paper's demonstration counts: flipping 40, scooping 60, zipping 50, for the simulated
+# tasks patterned on them (docs/sim.md).
+PAPER_DEMOS = {"spatula": 40, "spoon": 60, "zipper": 50}
+# The compact preset keeps the two tasks its 90-minute budget was measured on.
+COMPACT_DEMOS = {"spatula": 40, "spoon": 60}
 
 
 @dataclass(frozen=True)
@@ -119,6 +121,7 @@ PRESETS: dict[str, Preset] = {
     ),
     "compact": Preset(
         name="compact",
+        demos=dict(COMPACT_DEMOS),
         epochs=4,
         batch_size=32,
         patience=4,

@@ -45,7 +45,7 @@ PAPER_TABLE_I = {
     },
 }
 # The simulated tasks are patterned on the paper's first two (docs/sim.md).
-SIM_TO_PAPER = {"spatula": "flipping", "spoon": "scooping"}
+SIM_TO_PAPER = {"spatula": "flipping", "spoon": "scooping", "zipper": "zipping"}
 VARIANT_ORDER = ("vision_only", "scratch", "byola", "mlp_fusion", "avid", "frozen_audio")
 AUDIO_VARIANTS = ("scratch", "byola", "mlp_fusion", "avid", "frozen_audio")
 
