@@ -309,6 +309,49 @@ class Task:
         )
 
 
+def _container_walls(
+    v: Visuals,
+    x0: float,
+    x1: float,
+    cy: float,
+    y: float,
+    t: float,
+    wt: float,
+    cont: str,
+    rim_m: float,
+) -> list[str]:
+    """Four walls of thickness `t` and height `wt` around the inner box x0..x1, cy +- y.
+
+    Visibility protocol: in "train" the wall facing the camera is glass, so the contact is
+    visible; in "test" it is opaque, with a visual-only rim of `rim_m` on top (no collision: the
+    physics is the same) so that nothing inside (e.g. the stop bar's top at a high floor)
+    peeks over it at full resolution."""
+    xm, xh = (x0 + x1) / 2, (x1 - x0) / 2
+    walls = [
+        ("wall_front", xm, cy - y - t, xh + 2 * t, t),
+        ("wall_back", xm, cy + y + t, xh + 2 * t, t),
+        ("wall_left", x0 - t, cy, t, y),
+        ("wall_right", x1 + t, cy, t, y),
+    ]
+    parts = []
+    for name, px, py, sx, sy in walls:
+        rgba = cont
+        if name == "wall_front" and v.contact_visible:
+            rgba = _fmt([*v.container_rgb, GLASS_ALPHA])
+        parts.append(
+            f'<geom name="{name}" type="box" size="{sx:.4f} {sy:.4f} {wt / 2:.4f}" '
+            f'pos="{px:.4f} {py:.4f} {wt / 2:.4f}" rgba="{rgba}"/>'
+        )
+        if name == "wall_front" and not v.contact_visible and rim_m > 0:
+            rh = rim_m / 2
+            parts.append(
+                f'<geom name="wall_front_rim" type="box" size="{sx:.4f} {sy:.4f} {rh:.4f}" '
+                f'pos="{px:.4f} {py:.4f} {wt + rh:.4f}" rgba="{cont}" contype="0" '
+                f'conaffinity="0"/>'
+            )
+    return parts
+
+
 def _down_pose(p) -> np.ndarray:
     """TCP pose with the tool frame x forward (base x), z down (base -z)."""
     T = np.eye(4)
@@ -373,31 +416,7 @@ class SpatulaTask(Task):
             f'<geom name="floor" type="box" size="{xh:.4f} {y:.4f} {fz / 2:.5f}" '
             f'pos="{xm:.4f} {cy:.4f} {fz / 2:.5f}" rgba="{cont}" friction="1.0 0.005 0.0001"/>',
         ]
-        walls = [
-            ("wall_front", xm, cy - y - t, xh + 2 * t, t),
-            ("wall_back", xm, cy + y + t, xh + 2 * t, t),
-            ("wall_left", x0 - t, cy, t, y),
-            ("wall_right", x1 + t, cy, t, y),
-        ]
-        for name, px, py, sx, sy in walls:
-            # Visibility protocol: in "train" the wall facing the camera is glass, so the
-            # contact (floor, blade, pancake) is visible; in "test" it is opaque, with a
-            # visual-only rim on top (no collision: the physics is the same) so that nothing in
-            # the pan (the stop bar's top at a high floor) peeks over it at full resolution.
-            rgba = cont
-            if name == "wall_front" and v.contact_visible:
-                rgba = _fmt([*v.container_rgb, GLASS_ALPHA])
-            parts.append(
-                f'<geom name="{name}" type="box" size="{sx:.4f} {sy:.4f} {wt / 2:.4f}" '
-                f'pos="{px:.4f} {py:.4f} {wt / 2:.4f}" rgba="{rgba}"/>'
-            )
-            if name == "wall_front" and not v.contact_visible and self.test_rim_m > 0:
-                rh = self.test_rim_m / 2
-                parts.append(
-                    f'<geom name="wall_front_rim" type="box" size="{sx:.4f} {sy:.4f} {rh:.4f}" '
-                    f'pos="{px:.4f} {py:.4f} {wt + rh:.4f}" rgba="{cont}" contype="0" '
-                    f'conaffinity="0"/>'
-                )
+        parts += _container_walls(v, x0, x1, cy, y, t, wt, cont, self.test_rim_m)
         # The pancake: a flat slab on a rounded foot (its bottom edge). A blade that is on
         # the floor meets the rounded edge and wedges under; a blade a few millimetres high hits
         # the vertical side and only pushes it against the stop.
@@ -742,29 +761,7 @@ class ZipperTask(Task):
             f'pos="{xm:.4f} {cy:.4f} {rz - 0.005:.5f}" rgba="0.55 0.55 0.58 1" '
             f'friction="0.4 0.005 0.0001"/>',
         ]
-        walls = [
-            ("wall_front", xm, cy - y - t, xh + 2 * t, t),
-            ("wall_back", xm, cy + y + t, xh + 2 * t, t),
-            ("wall_left", x0 - t, cy, t, y),
-            ("wall_right", x1 + t, cy, t, y),
-        ]
-        for name, px, py, sx, sy in walls:
-            # Visibility protocol as the pan's: glass front wall in "train", opaque with a
-            # visual-only rim in "test".
-            rgba = cont
-            if name == "wall_front" and v.contact_visible:
-                rgba = _fmt([*v.container_rgb, GLASS_ALPHA])
-            parts.append(
-                f'<geom name="{name}" type="box" size="{sx:.4f} {sy:.4f} {wt / 2:.4f}" '
-                f'pos="{px:.4f} {py:.4f} {wt / 2:.4f}" rgba="{rgba}"/>'
-            )
-            if name == "wall_front" and not v.contact_visible and self.test_rim_m > 0:
-                rh = self.test_rim_m / 2
-                parts.append(
-                    f'<geom name="wall_front_rim" type="box" size="{sx:.4f} {sy:.4f} {rh:.4f}" '
-                    f'pos="{px:.4f} {py:.4f} {wt + rh:.4f}" rgba="{cont}" contype="0" '
-                    f'conaffinity="0"/>'
-                )
+        parts += _container_walls(v, x0, x1, cy, y, t, wt, cont, self.test_rim_m)
         # The slider: a rectangular frame just above the rail on a slide joint along x, with
         # friction (a zipper's resistance). A tooth that reaches the rail catches the frame's
         # front wall; one more than gap + height above the rail passes over it.

@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from ht_service.bench.timing import time_interleaved
+
 __all__ = ["build_bench_bundle", "encoder_call_times", "main"]
 
 VARIANTS = ("float32", "int8_static", "int8_dynamic", "fp16")
@@ -101,19 +103,6 @@ def _variants(
     return files, inputs, obs
 
 
-def _time_interleaved(fns: dict[str, Any], reps: int, warmup: int = 3) -> dict[str, list[float]]:
-    for _ in range(warmup):
-        for fn in fns.values():
-            fn()
-    out: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(reps):
-        for k, fn in fns.items():
-            t = time.perf_counter()
-            fn()
-            out[k].append((time.perf_counter() - t) * 1e3)
-    return out
-
-
 def encoder_call_times(
     files: dict[str, dict[str, Path]],
     inputs: dict[str, dict[str, np.ndarray]],
@@ -140,7 +129,8 @@ def encoder_call_times(
         def call(sess: Any, feeds: dict[str, np.ndarray] = one) -> Any:
             return sess.run(None, feeds)
 
-        times = _time_interleaved({v: (lambda s=s: call(s)) for v, s in sessions.items()}, reps)
+        candidates = {v: (lambda s=s: call(s)) for v, s in sessions.items()}
+        times = time_interleaved(candidates, reps, warmup=3)
         ref = np.concatenate(
             [sessions["float32"].run(None, {k: v[i : i + 1] for k, v in feeds_all.items()})[0]
              for i in range(len(next(iter(feeds_all.values()))))]

@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from ht_service.bench.timing import time_interleaved
 from ht_service.runtime import default_threads, default_workers
 
 BUDGET_MS = 2 / 30.0 * 1e3  # h = 2 steps at 30 Hz
@@ -42,21 +43,6 @@ BUDGET_MS = 2 / 30.0 * 1e3  # h = 2 steps at 30 Hz
 
 def _pct(xs: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(xs), q)) if xs else float("nan")
-
-
-def _time_interleaved(fns: dict[str, Any], reps: int, warmup: int = 2) -> dict[str, list[float]]:
-    """Run the candidates alternately (A B A B ...), so a change in machine load (other jobs on a
-    shared machine) hits them alike; returns milliseconds per call for each."""
-    for _ in range(warmup):
-        for fn in fns.values():
-            fn()
-    out: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(reps):
-        for k, fn in fns.items():
-            t = time.perf_counter()
-            fn()
-            out[k].append((time.perf_counter() - t) * 1e3)
-    return out
 
 
 def _summ(xs: list[float]) -> dict[str, float]:
@@ -126,7 +112,7 @@ def bench_ort_vs_torch(net: Any, bundle: Path, threads: int, reps: int) -> dict[
         policy.head_normalized(fe[None], ae)
 
     with torch.inference_mode():
-        times = _time_interleaved({"torch": run_torch, "ort": run_ort}, reps)
+        times = time_interleaved({"torch": run_torch, "ort": run_ort}, reps)
     t_torch, t_ort = times["torch"], times["ort"]
     with torch.inference_mode():
         ref = net(ti, ts).numpy()
@@ -180,7 +166,7 @@ def bench_cached_tick(bundle: Path, episode: Path, threads: int, reps: int) -> d
         )
         session.compute(t_obs)
 
-    times = _time_interleaved({"uncached": uncached, "cached": cached}, reps)
+    times = time_interleaved({"uncached": uncached, "cached": cached}, reps)
     t_unc, t_cac = times["uncached"], times["cached"]
     res = session.compute(t_obs)
     return {
@@ -559,7 +545,7 @@ def bench_batch_compute(
 
     results: dict[str, Any] = {}
     for n in counts:
-        times = _time_interleaved(
+        times = time_interleaved(
             {"unbatched": cycle(robots(n), False), "batched": cycle(robots(n), True)},
             reps,
             warmup=1,

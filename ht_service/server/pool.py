@@ -149,14 +149,6 @@ class InferencePool:
         submitted = time.perf_counter()
         times = [0.0, 0.0]
 
-        def settle(value: Any, exc: BaseException | None) -> None:
-            if fut.cancelled():
-                return
-            if exc is not None:
-                fut.set_exception(exc)
-            else:
-                fut.set_result(value)
-
         def job() -> None:
             start = time.perf_counter()
             times[0] = start - submitted
@@ -175,7 +167,7 @@ class InferencePool:
                     self._in_flight -= 1
                     self.metrics.queue_depth.set(self._in_flight)
                 with contextlib.suppress(RuntimeError):  # loop closed at shutdown
-                    loop.call_soon_threadsafe(settle, value, error)
+                    loop.call_soon_threadsafe(_settle, fut, value, error)
 
         with self._cv:
             self._enqueue(priority, job)
