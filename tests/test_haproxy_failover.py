@@ -13,7 +13,6 @@ import itertools
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -26,7 +25,7 @@ from live_service import free_port
 from client.clocks import WallClock
 from client.sources.replay import EpisodeReplay
 from client.stream import AFFINITY_HEADER, REPLICA_HEADER, StreamClient, affinity_key
-from ht_service.scale.haproxy import HAProxyOptions, parse_replicas, render_config
+from ht_service.scale.haproxy import HAProxyOptions, parse_replicas, render_config, server_status
 
 HAPROXY = shutil.which("haproxy")
 needs_haproxy = pytest.mark.skipif(
@@ -180,19 +179,6 @@ def _start_replica(port: int, log: Path) -> subprocess.Popen:
     )  # fmt: skip
 
 
-def _haproxy_status(sock_path: Path) -> dict[str, str]:
-    """Server name -> status (UP, DOWN, ...) from HAProxy's runtime API."""
-    with socket.socket(socket.AF_UNIX) as s:
-        s.settimeout(2)
-        s.connect(str(sock_path))
-        s.sendall(b"show stat\n")
-        data = b""
-        while chunk := s.recv(65536):
-            data += chunk
-    rows = [line.split(",") for line in data.decode().splitlines() if line and line[0] != "#"]
-    return {r[1]: r[17] for r in rows if r[0] == "ht_replicas" and r[1] != "BACKEND"}
-
-
 def _until(pred, timeout_s: float, what: str, poll_s: float = 0.05):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -279,9 +265,7 @@ def test_robot_affinity_and_failover_when_its_replica_is_killed(tmp_path, episod
             stdout=(tmp_path / "haproxy.log").open("wb"), stderr=subprocess.STDOUT,
         )  # fmt: skip
         _until(
-            lambda: (
-                set(_haproxy_status(sock).values()) == {"UP"} and len(_haproxy_status(sock)) == 2
-            ),
+            lambda: set(server_status(sock).values()) == {"UP"} and len(server_status(sock)) == 2,
             10,
             "HAProxy to see both replicas UP",
         )
@@ -362,7 +346,7 @@ def test_robot_affinity_and_failover_when_its_replica_is_killed(tmp_path, episod
         chunk = first_after[2]
         assert chunk.frame_times_s[-1] - chunk.frame_times_s[0] == pytest.approx(1.5, abs=0.05)
         assert chunk.audio_gap_fraction == pytest.approx(0.0, abs=1e-6)
-        assert _haproxy_status(sock)[f"replica{ports.index(port_of[expected])}"] == "DOWN"
+        assert server_status(sock)[f"replica{ports.index(port_of[expected])}"] == "DOWN"
         assert _replica_of(http, base, robot) == survivor
 
         # The survivor hangs (SIGSTOP: its sockets stay open, nothing answers): its health checks
@@ -377,7 +361,7 @@ def test_robot_affinity_and_failover_when_its_replica_is_killed(tmp_path, episod
         hang_s = time.monotonic() - hung_at
         print(f"hung replica: session closed by HAProxy after {hang_s:.2f} s")
         assert hang_s < 5.0
-        assert _haproxy_status(sock)[f"replica{ports.index(port_of[survivor])}"] == "DOWN"
+        assert server_status(sock)[f"replica{ports.index(port_of[survivor])}"] == "DOWN"
         dead_port = port_of[expected]
         procs[dead_port] = _start_replica(dead_port, tmp_path / "replica-restarted.log")
         robot_loop.run_until(

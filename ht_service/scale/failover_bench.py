@@ -21,7 +21,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -33,12 +32,6 @@ from typing import Any
 __all__ = ["main"]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _start_replica(port: int, log: Path) -> subprocess.Popen:
     env = {**os.environ, "HT_KEEP_WARM": "off", "HT_CAPACITY": os.environ.get("HT_CAPACITY", "4")}
     return subprocess.Popen(
@@ -46,18 +39,6 @@ def _start_replica(port: int, log: Path) -> subprocess.Popen:
          "--port", str(port), "--log-level", "warning"],
         env=env, stdout=log.open("ab"), stderr=subprocess.STDOUT,
     )  # fmt: skip
-
-
-def _status(sock: Path) -> dict[str, str]:
-    with socket.socket(socket.AF_UNIX) as s:
-        s.settimeout(2)
-        s.connect(str(sock))
-        s.sendall(b"show stat\n")
-        data = b""
-        while chunk := s.recv(65536):
-            data += chunk
-    rows = [ln.split(",") for ln in data.decode().splitlines() if ln and ln[0] != "#"]
-    return {r[1]: r[17] for r in rows if r[0] == "ht_replicas" and r[1] != "BACKEND"}
 
 
 def _until(pred: Any, timeout_s: float, what: str, step: Any = None) -> None:
@@ -94,13 +75,19 @@ def main(argv: list[str] | None = None) -> int:
     from client.clocks import WallClock
     from client.sources.replay import EpisodeReplay
     from client.stream import StreamClient
-    from ht_service.scale.haproxy import HAProxyOptions, parse_replicas, render_config
+    from ht_service.evidence.server import free_port
+    from ht_service.scale.haproxy import (
+        HAProxyOptions,
+        parse_replicas,
+        render_config,
+        server_status,
+    )
     from ht_service.synthetic import write_synthetic_dataset
 
     tmp = Path(tempfile.mkdtemp(prefix="ht-failover-"))
-    ports = [_free_port(), _free_port()]
+    ports = [free_port(), free_port()]
     procs = {p: _start_replica(p, tmp / f"replica-{p}.log") for p in ports}
-    front, sock = _free_port(), tmp / "haproxy.sock"
+    front, sock = free_port(), tmp / "haproxy.sock"
     options = HAProxyOptions(bind=f"127.0.0.1:{front}", stats_socket=str(sock))
     reps = parse_replicas([f"127.0.0.1:{p}" for p in ports])
     (tmp / "haproxy.cfg").write_text(render_config(reps, options))
@@ -117,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
             [haproxy, "-db", "-f", str(tmp / "haproxy.cfg")],
             stdout=(tmp / "haproxy.log").open("wb"), stderr=subprocess.STDOUT,
         )  # fmt: skip
-        _until(lambda: set(_status(sock).values()) == {"UP"}, 20, "both replicas UP")
+        _until(lambda: set(server_status(sock).values()) == {"UP"}, 20, "both replicas UP")
         clock = WallClock()
         replay = EpisodeReplay(episode, clock, start_s=clock.now() - 2.5)
         m = replay.reader.meta
@@ -160,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
                 # replace it, and wait until HAProxy has seen it go and the new one come: a
                 # status read too early still says UP for the dead one
                 name = f"replica{ports.index(port)}"
-                _until(lambda n=name: _status(sock)[n].startswith("DOWN"), 30, "DOWN", step)
+                _until(lambda n=name: server_status(sock)[n].startswith("DOWN"), 30, "DOWN", step)
                 old = procs[port]
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(old.pid, signal.SIGKILL)
@@ -168,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
                 procs[port] = _start_replica(port, tmp / f"replica-{port}.log")
                 _until(lambda p=port: http.get(f"http://127.0.0.1:{p}/readyz").status_code
                        == 200, 120, "the new replica ready", step)  # fmt: skip
-                _until(lambda: set(_status(sock).values()) == {"UP"}, 30, "both UP", step)
+                _until(lambda: set(server_status(sock).values()) == {"UP"}, 30, "both UP", step)
         stats = client.stats
         counters = {
             "requests": stats.requests,

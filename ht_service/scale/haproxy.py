@@ -33,9 +33,11 @@ from __future__ import annotations
 
 import ipaddress
 import re
+import socket
 from dataclasses import dataclass
+from pathlib import Path
 
-__all__ = ["AFFINITY_HEADER", "HAProxyOptions", "parse_replicas", "render_config"]
+__all__ = ["AFFINITY_HEADER", "HAProxyOptions", "parse_replicas", "render_config", "server_status"]
 
 AFFINITY_HEADER = "X-HT-Robot"
 _NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
@@ -190,3 +192,17 @@ def render_config(replicas: list[Replica], options: HAProxyOptions | None = None
     ]
     lines += [f"    server {r.name} {r.address} check" for r in replicas]
     return "\n".join(lines) + "\n"
+
+
+def server_status(stats_socket: str | Path) -> dict[str, str]:
+    """Server name -> status (UP, DOWN, ...) of the ``ht_replicas`` backend, read from HAProxy's
+    runtime API (``show stat`` on the stats socket that ``HAProxyOptions.stats_socket`` adds)."""
+    with socket.socket(socket.AF_UNIX) as s:
+        s.settimeout(2)
+        s.connect(str(stats_socket))
+        s.sendall(b"show stat\n")
+        data = b""
+        while chunk := s.recv(65536):
+            data += chunk
+    rows = [line.split(",") for line in data.decode().splitlines() if line and line[0] != "#"]
+    return {r[1]: r[17] for r in rows if r[0] == "ht_replicas" and r[1] != "BACKEND"}
