@@ -54,6 +54,7 @@ from torch import nn
 
 from ht_service.policy.config import AvidConfig
 from ht_service.policy.encoders import IMAGENET_MEAN, IMAGENET_STD, AVIDAudioEncoder
+from ht_service.policy.run import atomic_torch_save, load_resume_state
 
 __all__ = [
     "AVID_FORMAT",
@@ -531,12 +532,6 @@ def _plot(metrics: list[dict[str, Any]], path: Path) -> None:
     tmp.replace(path)
 
 
-def _save(obj: Any, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    tmp.replace(path)
-
-
 def pretrain_avid(
     episodes: Any,
     out: str | Path,
@@ -561,9 +556,7 @@ def pretrain_avid(
     last_path = out / "last.pt"
     state: dict[str, Any] | None = None
     if resume:
-        if not last_path.exists():
-            raise FileNotFoundError(f"--resume: {last_path} does not exist")
-        state = torch.load(last_path, map_location="cpu", weights_only=True)
+        state = load_resume_state(out)
         cfg = AvidConfig.from_dict(state["config"])
     cfg = cfg or AvidConfig.paper()
     if cfg.num_threads:
@@ -762,7 +755,7 @@ def pretrain_avid(
         metrics.append(row)
         with open(metrics_path, "a") as f:
             f.write(json.dumps(row) + "\n")
-        _save(
+        atomic_torch_save(
             {
                 "format": AVID_FORMAT,
                 "epoch": epoch,
@@ -815,7 +808,7 @@ def pretrain_avid(
         "torch": torch.__version__,
         "wall_s": round(time.time() - t_start, 3),
     }
-    _save(
+    atomic_torch_save(
         {
             "format": AVID_FORMAT,
             "version": 1,

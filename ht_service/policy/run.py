@@ -34,6 +34,15 @@ def atomic_torch_save(obj: Any, path: Path) -> None:
     os.replace(tmp, path)
 
 
+def load_resume_state(out: Path) -> dict[str, Any]:
+    """The ``out/last.pt`` a ``--resume`` continues from (what a training loop saved at the end
+    of its last finished epoch)."""
+    last_path = out / "last.pt"
+    if not last_path.exists():
+        raise FileNotFoundError(f"--resume: {last_path} does not exist")
+    return torch.load(last_path, map_location="cpu", weights_only=True)
+
+
 def load_model_file(path: str | Path) -> dict[str, Any]:
     p = Path(path)
     if not p.is_file():

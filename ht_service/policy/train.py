@@ -35,7 +35,7 @@ from ht_service.policy.dataset import (
 )
 from ht_service.policy.model import PolicyNet, count_parameters
 from ht_service.policy.normalization import Normalization
-from ht_service.policy.run import MODEL_FORMAT, atomic_torch_save
+from ht_service.policy.run import MODEL_FORMAT, atomic_torch_save, load_resume_state
 
 __all__ = ["check_pretrained_audio", "masked_mse", "train"]
 
@@ -186,9 +186,7 @@ def train(
     last_path = out / "last.pt"
     state: dict[str, Any] | None = None
     if resume:
-        if not last_path.exists():
-            raise FileNotFoundError(f"--resume: {last_path} does not exist")
-        state = torch.load(last_path, map_location="cpu", weights_only=True)
+        state = load_resume_state(out)
         cfg = ModelConfig.from_dict(state["model_config"])
         tcfg = TrainConfig.from_dict(state["train_config"])
     cfg = cfg or ModelConfig.paper()
