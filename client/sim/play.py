@@ -178,8 +178,8 @@ def run_play_episode(task, seed: int, setting: str = "train", *, out_path=None,
                      cfg: PlayConfig | None = None) -> dict:  # fmt: skip
     """One play episode of `task` (reset with `seed`), optionally written to `out_path`;
     returns a summary (steps, strokes, sensed contacts, peak force, path)."""
-    from client.runner import add_step, record_packet
-    from client.sim.runner import make_safety, open_writer
+    from client.runner import add_step
+    from client.sim.runner import drain_sensors, make_safety, open_writer
 
     cfg = cfg or PlayConfig()
     task.reset(seed, setting)
@@ -196,7 +196,7 @@ def run_play_episode(task, seed: int, setting: str = "train", *, out_path=None,
     try:
         if writer is not None:
             writer.__enter__()
-            record_packet(writer, task.sensors.poll())
+        drain_sensors(task, writer)
         while steps * dt < duration and not task.done():
             state = safety.read_state()
             force = state.force_n
@@ -207,9 +207,7 @@ def run_play_episode(task, seed: int, setting: str = "train", *, out_path=None,
                 add_step(writer, steps * dt, state, executed)
             steps += 1
             task.clock.sleep_until(steps * dt)
-            packet = task.sensors.poll()
-            if writer is not None:
-                record_packet(writer, packet)
+            drain_sensors(task, writer)
         if writer is not None:
             path = str(writer.finish(success=None, reward=None))
     except BaseException:

@@ -74,7 +74,8 @@ def open_writer(path: Path, task: Task, metadata: dict | None = None):
     )
 
 
-def _drain(task: Task, writer) -> None:
+def drain_sensors(task: Task, writer) -> None:
+    """Take what the simulated sensors produced since the last poll; record it when writing."""
     packet = task.sensors.poll()
     if writer is not None:
         record_packet(writer, packet)
@@ -106,7 +107,7 @@ def run_expert_episode(
     try:
         if writer is not None:
             writer.__enter__()
-        _drain(task, writer)
+        drain_sensors(task, writer)
         while not task.done():
             t = steps * dt
             state = safety.read_state()
@@ -119,7 +120,7 @@ def run_expert_episode(
                 add_step(writer, t, state, executed)
             steps += 1
             task.clock.sleep_until(steps * dt)
-            _drain(task, writer)
+            drain_sensors(task, writer)
             if expert.finished:
                 tail += dt
                 if tail >= tail_s:
