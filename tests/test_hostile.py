@@ -367,7 +367,9 @@ def test_half_open_http_requests_are_closed_within_the_deadlines(srv):
 
 
 def test_admission_refuses_sessions_beyond_capacity_with_1013():
-    app = create_app(Settings(capacity=2.0, keep_warm="off"))
+    # without frame skipping a robot's frames cost in proportion to its camera rate (with it, a
+    # 60 Hz camera on this 30 Hz bundle needs half its frames: tests/test_admission.py)
+    app = create_app(Settings(capacity=2.0, keep_warm="off", frame_skip=False))
     with serve_in_thread(app) as url:
         ready = wait_ready(url)
         cap = ready["capacity"]

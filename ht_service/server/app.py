@@ -195,7 +195,9 @@ class ServiceState:
         """Time the jobs a session causes on this bundle, here, and size the budget."""
         from ht_service.server.capacity import Capacity, measure_costs
 
-        costs = measure_costs(policy)
+        costs = measure_costs(
+            policy, max_rows=self.settings.batch_max if self.settings.batch else 1
+        )
         cap = Capacity(
             self.infer_workers,
             costs,
@@ -204,6 +206,7 @@ class ServiceState:
             default_h=policy.default_h,
             configured_sessions=self.settings.capacity,
             enabled=self.settings.admission,
+            frame_skip=self.settings.frame_skip,
         )
         self.metrics.capacity_budget.set(cap.budget)
         self.metrics.capacity_sessions.set(cap.sessions_at_default_rates)

@@ -64,18 +64,19 @@ def _run_rows(
     outs = []
     for lo in range(0, len(x), step):
         outs.append(fn(x[lo : lo + step]))
-        who = {
-            id(sessions[owners[i]]): sessions[owners[i]] for i in range(lo, min(lo + step, len(x)))
-        }
+        hi = min(lo + step, len(x))
+        who = {id(sessions[owners[i]]): sessions[owners[i]] for i in range(lo, hi)}
         shared = len(who) > 1
         for s in who.values():
             with s._lock:
                 if encoder == "vision":
                     s.vision_calls += 1
                     s.vision_shared_calls += int(shared)
+                    s.vision_call_rows += hi - lo
                 else:
                     s.audio_calls += 1
                     s.audio_shared_calls += int(shared)
+                    s.audio_call_rows += hi - lo
         if metrics is not None:
             metrics.encoder_calls_total.labels(encoder=encoder).inc()
             metrics.encoder_rows_total.labels(encoder=encoder).inc(min(step, len(x) - lo))

@@ -167,6 +167,9 @@ class StreamSession:
         self.vision_shared_calls = 0  # ... together with other sessions' rows
         self.audio_calls = 0
         self.audio_shared_calls = 0
+        # rows of all the calls above, summed (their mean batch size: server/capacity.py)
+        self.vision_call_rows = 0
+        self.audio_call_rows = 0
         # tick mode
         self.tick_t0: float | None = None
         self.next_tick = 0

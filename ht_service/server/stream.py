@@ -336,6 +336,7 @@ class StreamHandler:
             frame_skip=self.settings.frame_skip,
             metrics=self.metrics,
         )
+        state.capacity.attach(self.conn_id, self.session)  # its counters refine admission
         log.info(
             "session %s opened (robot %s, %d ch %d Hz %s, camera %.1f Hz, mode %s, "
             "mic latency %.4f s)",
