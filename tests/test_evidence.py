@@ -12,12 +12,21 @@ from pathlib import Path
 
 import pytest
 
+from ht_service.evidence.analysis import control_contrasts, primary_contrast, secondary_contrasts
 from ht_service.evidence.pipeline import EvalKey, Pipeline, RunItem, append_jsonl, read_jsonl
 from ht_service.evidence.presets import PRESETS, Preset, get_preset
-from ht_service.evidence.report import cell, claim_check, diff_interval, write_report
-from ht_service.evidence.stats import mean_std, seed_spread, wilson_interval
+from ht_service.evidence.report import cell, write_report
+from ht_service.evidence.stats import (
+    hierarchical_rate,
+    holm,
+    mean_std,
+    paired_difference,
+    seed_spread,
+    wilson_interval,
+)
 
 REPO = Path(__file__).resolve().parents[1]
+FOUR = ("vision_only", "scratch", "byola", "avid_id")
 
 
 # -- intervals -----------------------------------------------------------------------------------
@@ -52,14 +61,65 @@ def test_wilson_interval_narrows_with_n_and_rejects_bad_counts():
         wilson_interval(2.5, 10)
 
 
-def test_newcombe_difference_interval_matches_the_papers_example():
-    # Newcombe (1998), "Interval estimation for the difference between independent
-    # proportions", example 56/70 vs 48/80: method 10 gives 0.0524 to 0.3339.
-    lo, hi = diff_interval(56, 70, 48, 80)
-    assert lo == pytest.approx(0.0524, abs=5e-5) and hi == pytest.approx(0.3339, abs=5e-5)
-    lo, hi = diff_interval(3, 10, 9, 10)
-    assert hi < 0  # clearly worse
-    assert diff_interval(5, 10, 5, 10)[0] < 0 < diff_interval(5, 10, 5, 10)[1]
+def test_hierarchical_interval_is_wider_than_wilson_when_seeds_differ():
+    # the issue's example: one variant's per-seed successes 5/7, 0/7, 2/7 on spatula
+    per_seed = {0: [True] * 5 + [False] * 2, 1: [False] * 7, 2: [True] * 2 + [False] * 5}
+    h = hierarchical_rate(per_seed)
+    assert h["rate"] == pytest.approx(1 / 3) and h["seeds"] == 3 and h["n"] == 21
+    lo, hi = wilson_interval(7, 21)  # treats the 21 rollouts as independent
+    assert h["low"] == 0.0 and h["high"] > hi + 0.1  # the seed spread is in the interval
+    assert lo > 0.15
+    # identical seeds: only the rollout noise is left
+    same = hierarchical_rate({s: [True, True, False, False] for s in range(5)})
+    assert same["rate"] == 0.5 and 0.2 < same["low"] < 0.5 < same["high"] < 0.8
+    assert hierarchical_rate({0: [True] * 4, 1: [True] * 4}) == {
+        "rate": 1.0, "low": 1.0, "high": 1.0, "seeds": 2, "n": 8
+    }  # fmt: skip
+    with pytest.raises(ValueError, match="seed 1 has no rollouts"):
+        hierarchical_rate({0: [True], 1: []})
+
+
+def test_hierarchical_interval_covers_the_true_rate_where_wilson_does_not():
+    # 300 simulated experiments: 5 training seeds whose success rates differ (Beta(1, 1.5)),
+    # 4 rollouts each. The truth is the mean rate over seeds, 0.4.
+    import numpy as np
+
+    rng = np.random.default_rng(7)
+    hits_h = hits_w = 0
+    trials = 300
+    for t in range(trials):
+        p = rng.beta(1.0, 1.5, size=5)
+        per_seed = {s: list(rng.random(4) < p[s]) for s in range(5)}
+        h = hierarchical_rate(per_seed, reps=1000, seed=t)
+        hits_h += h["low"] <= 0.4 <= h["high"]
+        k = sum(sum(v) for v in per_seed.values())
+        lo, hi = wilson_interval(int(k), 20)
+        hits_w += lo <= 0.4 <= hi
+    assert hits_h / trials >= 0.85  # percentile bootstrap with 5 seeds: near nominal
+    assert hits_w / trials < hits_h / trials  # rollouts as independent: too narrow
+
+
+def test_paired_difference_and_holm():
+    # a wins on every pair, 5 seeds x 3 rollouts: the interval is [1, 1] and p is tiny
+    win = {s: [(True, False)] * 3 for s in range(5)}
+    d = paired_difference([win], reps=2000)
+    assert (d["diff"], d["low"], d["high"]) == (1.0, 1.0, 1.0)
+    assert d["p"] == pytest.approx(2 / 2001) and d["pairs"] == 15 and d["seeds"] == 5
+    # identical outcomes: no difference, p = 1
+    same = {s: [(True, True), (False, False)] for s in range(5)}
+    d = paired_difference([same], reps=2000)
+    assert (d["diff"], d["low"], d["high"], d["p"]) == (0.0, 0.0, 0.0, 1.0)
+    # pooled over two strata (tasks): the mean of the task differences
+    d = paired_difference([win, same], reps=2000)
+    assert d["diff"] == 0.5 and d["strata"] == 2 and 0.0 < d["low"] <= 0.5 <= d["high"]
+    # pairing matters: the same success counts, but b fails exactly where a fails
+    paired = {s: [(True, True), (True, True), (False, False), (True, False)] for s in range(5)}
+    assert paired_difference([paired])["low"] > 0  # every pair's difference is >= 0
+    # Holm (1979): step-down, monotone, in the order given
+    assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
+    assert holm([]) == [] and holm([0.6]) == [0.6]
+    with pytest.raises(ValueError, match="p values"):
+        holm([1.5])
 
 
 def test_seed_spread_and_mean_std():
@@ -87,16 +147,20 @@ def _small_preset() -> Preset:
 
 def test_plan_counts_shares_rollout_seeds_and_dedups_ablation_baselines(tmp_path):
     pipe = Pipeline(_small_preset(), tmp_path / "out", log=lambda _: None)
-    assert pipe.variants == ("vision_only", "scratch", "byola", "mlp_fusion")
-    assert pipe.reference == "scratch"  # no AVID weights
+    assert pipe.variants == ("vision_only", "scratch", "byola", "avid_id", "frozen_id", "mlp_id")
+    assert pipe.reference == "avid_id"  # no AudioSet weights: in-domain AVID is "Ours"
     items = pipe.run_items()
-    # 2 tasks x 4 variants x 2 seeds, + spatula scratch at 50 % and 150 % for seed 0
-    assert len(items) == 16 + 2
-    assert RunItem("spatula", "scratch", 0, 150) in items
-    assert RunItem("spoon", "scratch", 0, 50) not in items
+    # 2 tasks x 6 variants x 2 seeds, + spatula avid_id at 50 % and 150 % for seed 0
+    assert len(items) == 24 + 2
+    assert RunItem("spatula", "avid_id", 0, 150) in items
+    assert RunItem("spoon", "avid_id", 0, 50) not in items
     keys = pipe.eval_keys()
     assert len(keys) == len(set(keys))
-    main = [k for k in keys if k.data_pct == 100 and k.h == 2 and k.added_latency_ms == 0]
+    main = [
+        k
+        for k in keys
+        if k.data_pct == 100 and k.h == 2 and k.added_latency_ms == 0 and k.audio == "real"
+    ]
     # every variant is evaluated on the same rollout seeds
     by_variant: dict[str, set] = {}
     for k in main:
@@ -104,28 +168,56 @@ def test_plan_counts_shares_rollout_seeds_and_dedups_ablation_baselines(tmp_path
             by_variant.setdefault(k.variant, set()).add((k.task, k.seed, k.setting, k.rollout_seed))
     assert len({frozenset(v) for v in by_variant.values()}) == 1
     assert len(next(iter(by_variant.values()))) == 2 * 2 * 2 * 3
-    # main 2x4x2x2x3 = 96; ablations on spatula/train/seed 0, 5 rollouts: baseline adds
-    # 2 (k=3,4), data 50/150: 10, h=1/4: 10, +100 ms: 5, mlp_fusion: 2 -> 29
-    assert len(keys) == 96 + 29
-    assert EvalKey("spatula", "scratch", 0, 100, "train", 2, 100, 10_004) in keys
+    # main 2x6x2x2x3 = 144; ablations on spatula/train/seed 0, 5 rollouts: baseline adds
+    # 2 (k=3,4), data 50/150: 10, h=1/4: 10, +100 ms: 5, mlp_id: 2 -> 29; audio controls:
+    # 2 tasks x 2 controls x 2 seeds x test visuals x 3 rollouts = 24, on the main seeds
+    assert len(keys) == 144 + 29 + 24
+    assert EvalKey("spatula", "avid_id", 0, 100, "train", 2, 100, 10_004) in keys
+    controls = [k for k in keys if k.audio != "real"]
+    assert {k.audio for k in controls} == {"shuffled", "no_contact"}
+    assert {(k.variant, k.setting) for k in controls} == {("avid_id", "test")}
+    assert {(k.task, k.seed, k.rollout_seed) for k in controls} <= {
+        (k.task, k.seed, k.rollout_seed) for k in main
+    }
+    assert EvalKey.from_record({**controls[0].as_dict()}) == controls[0]
+    old = {k: v for k, v in main[0].as_dict().items() if k != "audio"}  # an older record
+    assert EvalKey.from_record(old) == main[0]
     assert not [k for k in keys if k.task == "spoon" and k.h != 2]
     assert pipe.preset.n_demos("spatula", 50) == 2 and pipe.preset.max_demos("spoon") == 9
 
 
 def test_presets_are_consistent():
-    smoke, compact, paper = (get_preset(n) for n in ("smoke", "compact", "paper"))
+    smoke, compact, cpu, paper = (get_preset(n) for n in ("smoke", "compact", "cpu", "paper"))
     assert compact.demos == {"spatula": 40, "spoon": 60}  # the paper's flipping / scooping
-    assert compact.seeds == (0, 1, 2) and paper.seeds == (0, 1, 2)
-    assert compact.rollouts_per_seed * len(compact.seeds) >= 20
+    assert cpu.demos == paper.demos == {"spatula": 40, "spoon": 60, "zipper": 50}
+    assert len(cpu.seeds) >= 5 and len(paper.seeds) >= 5  # the variance lives in the seeds
     assert paper.model_config == "paper" and paper.render == (480, 640)
+    assert paper.avid_config == "paper" and paper.avid_play_episodes > 0
     assert smoke.seeds == (0,) and smoke.duration_s is not None
-    assert set(PRESETS) == {"smoke", "compact", "paper"}
+    assert set(PRESETS) == {"smoke", "compact", "cpu", "paper"}
+    for p in PRESETS.values():
+        assert p.primary == ("avid_id", "vision_only", "test")  # fixed before any run
     with pytest.raises(ValueError, match="preset must be one of"):
         get_preset("huge")
     with pytest.raises(ValueError, match="data_pcts must include 100"):
         Preset(name="x", data_pcts=(50, 150))
     with pytest.raises(ValueError, match="tasks must be a subset"):
         Pipeline(smoke, "/tmp/unused-evidence", tasks=["zipping"], log=lambda _: None)
+    with pytest.raises(ValueError, match="variants must include vision_only"):
+        Preset(name="x", variants=("scratch", "avid"))
+    with pytest.raises(ValueError, match="controls must be among"):
+        Preset(name="x", controls=("reversed",))
+    with pytest.raises(ValueError, match="shard"):
+        Pipeline(smoke, "/tmp/unused-evidence", shard=(2, 2), log=lambda _: None)
+
+
+def test_shards_split_every_stage_without_overlap(tmp_path):
+    pre = _small_preset()
+    a, b = (Pipeline(pre, tmp_path / "o", shard=(i, 2), log=lambda _: None) for i in (0, 1))
+    items = Pipeline(pre, tmp_path / "o", log=lambda _: None).run_items()
+    mine_a, mine_b = a._mine(items), b._mine(items)
+    assert not set(mine_a) & set(mine_b) and sorted(mine_a + mine_b, key=items.index) == items
+    assert abs(len(mine_a) - len(mine_b)) <= 1
 
 
 def test_jsonl_append_and_torn_last_line(tmp_path):
@@ -148,7 +240,10 @@ def _record(key: EvalKey, success: bool, reward: float) -> dict:
         "sim_time_s": 10.0,
         "wall_s": 3.0,
         "latency_p50_s": 0.0,
-        "executed": 290,
+        "rtt_wall_p50_ms": 12.5 if key.added_latency_ms == 0 else 13.5,
+        "rtt_wall_p95_ms": 20.0,
+        "executed": 290 - key.added_latency_ms // 10,
+        "starved_ticks": key.added_latency_ms // 10,
         "preset": "compact",
         "metrics": {"peak_force_n": 20.0},
     }
@@ -156,9 +251,10 @@ def _record(key: EvalKey, success: bool, reward: float) -> dict:
 
 def _outcome(key: EvalKey) -> tuple[bool, float]:
     """A made-up but fixed world: audio variants succeed on 2 of 3 main rollouts per seed
-    (all of them on the train visuals for seed 1), vision-only never; h=1 always fails."""
+    (all of them on the train visuals for seed 1), vision-only never; h=1 always fails, and so
+    does every rollout with shuffled or contact-free audio (a policy that listens)."""
     k = key.rollout_seed % 1000
-    if key.variant == "vision_only" or key.h == 1:
+    if key.variant == "vision_only" or key.h == 1 or key.audio != "real":
         return False, 0.1
     if key.setting == "train" and key.seed == 1:
         return True, 1.0
@@ -193,49 +289,63 @@ def _tiny_png() -> bytes:
     return buf.getvalue()
 
 
+def _h(per_seed: dict) -> str:
+    h = hierarchical_rate(per_seed)
+    return f"{100 * h['rate']:.1f} [{100 * h['low']:.1f}, {100 * h['high']:.1f}]"
+
+
 def test_report_tables_from_recorded_rollouts(recorded_run, tmp_path):
     md_path = write_report(recorded_run, report_md=tmp_path / "pub" / "results.md")
     md = md_path.read_text()
     assets = md_path.parent / "results"
-    # scratch, spatula, test visuals: seeds 0 and 1 each 2/3 -> 4/6 = 66.7 % [30.0, 90.3]
-    lo, hi = wilson_interval(4, 6)
-    row = f"| spatula | test | scratch | 6 | 66.7 [{100 * lo:.1f}, {100 * hi:.1f}] | 66.7 ± 0.0 |"
-    assert row in md
-    # train visuals: seed 0 2/3, seed 1 3/3 -> 5/6; per-seed mean 83.3, std 23.6; the extra
-    # ablation rollouts of scratch seed 0 (k = 3, 4) are not in the main table
-    lo, hi = wilson_interval(5, 6)
-    assert (
-        f"| spatula | train | scratch | 6 | 83.3 [{100 * lo:.1f}, {100 * hi:.1f}] | 83.3 ± 23.6 |"
-        in md
-    )
-    assert "| spatula | test | vision_only | 6 | 0.0 [0.0, 39.0] | 0.0 ± 0.0 |" in md
-    # the paper's Table I beside it
-    assert "| Ours (AVID) | 50.0 | 78.1 | 88.9 | not run | not run |" in md
+    two_of_three = [True, True, False]
+    # scratch, spatula, test visuals: seeds 0 and 1 each 2/3; reward per seed (.9+.9+.2)/3
+    cell_test = _h({0: two_of_three, 1: two_of_three})
+    assert f"| spatula | test | scratch | 6 | {cell_test} | 2/3 2/3 | 0.667 |" in md
+    # train visuals: seed 0 2/3, seed 1 3/3 -> the mean of the seed rates, 83.3; the extra
+    # ablation rollouts of avid_id seed 0 (k = 3, 4) are not in the main table
+    cell_train = _h({0: two_of_three, 1: [True] * 3})
+    assert cell_train.startswith("83.3 [")
+    assert f"| spatula | train | avid_id | 6 | {cell_train} | 2/3 3/3 |" in md
+    assert "| spatula | test | vision_only | 6 | 0.0 [0.0, 0.0] | 0/3 0/3 | 0.100 |" in md
+    # the paper's Table I beside it, with the in-domain row as "Ours"
+    assert f"| Ours (in-domain AVID) | 50.0 | 78.1 | 88.9 | {cell_test} | {cell_test} |" in md
+    assert "| Ours (AudioSet AVID) | - | - | - | no AudioSet weights | no AudioSet weights |" in md
     assert re.search(r"\| Vision-Only \| 0\.0 \| 28\.1 \| 44\.4 \| 0\.0 \[", md)
-    # the claim check: +66.7 points with Newcombe's interval above zero
-    lo, hi = diff_interval(4, 6, 0, 6)
-    assert f"scratch +66.7 [{100 * lo:+.1f}, {100 * hi:+.1f}]" in md
-    assert lo > 0 and "audio helps: scratch beats vision-only" in md
-    # ablations (spatula, train, seed 0, 5 rollouts): h = 1 fails always; baseline has 5
-    # rollouts (k = 0..4 -> successes at k = 0, 1, 3, 4)
-    # h = 1 against the main setting (h = 2): 0/5 - 4/5 = -80 points, interval below zero
-    lo, hi = diff_interval(0, 5, 4, 5)
-    assert hi < 0
-    assert (
-        f"| executed steps h | h=1 | 5 | 0.0 [0.0, 43.4] | 0.100 | "
-        f"-80.0 [{100 * lo:+.1f}, {100 * hi:+.1f}]* |" in md
-    )
+    # the primary contrast: avid_id - vision_only on test visuals, pooled over both tasks
+    m = re.search(r"pooled over spatula, spoon .*?\*\*\+66\.7 points \[([+-][\d.]+), ", md)
+    assert m and float(m.group(1)) > 0
+    assert "**avid_id beats vision_only**" in md
+    # secondary contrasts, Holm-adjusted: scratch vs vision-only per task and setting
+    row = re.search(r"\| spoon \| test \| scratch - vision_only \| \+66\.7 \[.*?\] \| ([\d.]+) \| "
+                    r"([\d.]+) \| (yes|no) \|", md)  # fmt: skip
+    assert row and float(row.group(2)) >= float(row.group(1))  # adjusted >= raw
+    assert "| spatula | test | avid_id - scratch | +0.0 [+0.0, +0.0] | 1.000 | 1.000 | no |" in md
+    # audio controls: the listening policy drops to 0 with shuffled / contact-free audio
+    assert "## Audio controls" in md
+    assert f"| spatula | test | avid_id, real audio | 6 | {cell_test} | 2/3 2/3 | - |" in md
+    assert re.search(r"\| spatula \| test \| avid_id, shuffled \| 6 \| 0\.0 \[0\.0, 0\.0\] \| "
+                     r"0/3 0/3 \| \+66\.7 \[", md)  # fmt: skip
+    assert "| spatula | test | avid_id, no contact | 6 |" in md
+    # ablations (spatula, train, seed 0, 5 rollouts): h = 1 fails always; the main setting
+    # succeeds at k = 0, 1, 3, 4: paired -80 points, interval below zero
+    assert re.search(r"\| executed steps h \| h=1 \| 5 \| 0\.0 \[0\.0, 43\.4\] \| 0\.100 \| "
+                     r"-80\.0 \[-[\d.]+, -[\d.]+\]\* \|", md)  # fmt: skip
     lo, hi = wilson_interval(4, 5)
     assert (
         f"| executed steps h | h=2 | 5 | 80.0 [{100 * lo:.1f}, {100 * hi:.1f}] | 0.760 | (main) |"
         in md
     )
     assert "Resolved at this number of rollouts: executed steps h h=1." in md
+    # the latency ablation with the executor's counters and wall-clock round trips
+    assert "**spatula: serving latency in detail.**" in md
+    assert "| +0 ms | 5 | 80.0 | 100.0 | 0.0 | 0.0 | 12.5 | 20.0 |" in md
+    assert "| +100 ms | 5 | 80.0 | 96.6 | 3.4 | 0.0 | 13.5 | 20.0 |" in md
     # stage totals and the end-to-end time of the invocations
     assert "| **all stages** | - | - | **60** (1.0 min) |" in md
     assert "End to end: 1.1 min of `ht evidence run` in 2 invocation(s) (stages eval, train)" in md
     assert "| added serving latency | +100 ms | 5 |" in md
-    assert "| fusion | MLP (scratch audio) | 5 |" in md
+    assert "| fusion | MLP | 5 |" in md
     assert "| data size | 150 % | 5 |" in md
     assert "What differs from the paper and why" in md
     assert "- tsne spoon: last" in md  # failures are listed
@@ -245,15 +355,17 @@ def test_report_tables_from_recorded_rollouts(recorded_run, tmp_path):
     # the raw data beside it
     with open(assets / "rollouts.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 125 and {"task", "variant", "success", "reward"} <= set(rows[0])
-    assert len(read_jsonl(assets / "rollouts.jsonl")) == 125
+    assert len(rows) == 197 and {"task", "variant", "success", "reward", "audio"} <= set(rows[0])
+    assert len(read_jsonl(assets / "rollouts.jsonl")) == 197
     summary = json.loads((assets / "summary.json").read_text())
     cell_ = next(
         c
         for c in summary["main"]
-        if (c["task"], c["setting"], c["variant"]) == ("spatula", "train", "scratch")
+        if (c["task"], c["setting"], c["variant"]) == ("spatula", "train", "avid_id")
     )
     assert cell_["n"] == 6 and cell_["successes"] == 5 and cell_["seeds"] == 2
+    assert summary["primary"]["diff"] == pytest.approx(2 / 3)
+    assert {c["control"] for c in summary["controls"]} == {"shuffled", "no_contact"}
     assert "not evidence" not in md  # only the smoke preset carries the warning
 
 
@@ -265,22 +377,38 @@ def test_smoke_report_is_labelled_and_all_failures_say_nothing(tmp_path):
         append_jsonl(out / "rollouts.jsonl", _record(key, False, 0.0))
     md = write_report(out).read_text()
     assert "a pipeline check, not evidence" in md
-    assert "no policy succeeded in this cell" in md
+    assert "**not resolved**" in md  # every rollout failed: the primary contrast is 0 [0, 0]
     assert (out / "report" / "results" / "success.png").exists()
 
 
-def test_cell_and_claim_check_on_hand_made_records():
+def test_cell_and_contrasts_on_hand_made_records():
     recs = [
-        {"task": "t", "setting": "test", "variant": v, "seed": s, "success": ok, "reward": r}
-        for v, outcomes in (("vision_only", [0, 0, 1, 0]), ("scratch", [1, 1, 1, 0]))
-        for s, (ok, r) in enumerate((bool(o), float(o)) for o in outcomes)
-    ]
-    c = cell([r for r in recs if r["variant"] == "scratch"])
-    assert c["n"] == 4 and c["successes"] == 3 and c["seeds"] == 4
-    assert c["reward_seed_mean"] == pytest.approx(0.75) and c["seed_std"] == pytest.approx(0.5)
-    (chk,) = claim_check(recs, ["vision_only", "scratch"])
-    assert chk["rows"][0]["diff"] == pytest.approx(0.5)
-    assert chk["verdict"].startswith("inconclusive")  # 3/4 vs 1/4 is not enough rollouts
+        {"task": "t", "setting": "test", "variant": v, "seed": s, "rollout_seed": 100 + k,
+         "success": bool(o), "reward": float(o), "audio": "real"}
+        for v, per_seed in (("vision_only", [[0, 0], [1, 0]]), ("avid_id", [[1, 1], [1, 0]]),
+                            ("scratch", [[1, 0], [0, 0]]))
+        for s, outs in enumerate(per_seed)
+        for k, o in enumerate(outs)
+    ]  # fmt: skip
+    c = cell([r for r in recs if r["variant"] == "avid_id"])
+    assert c["n"] == 4 and c["successes"] == 3 and c["seeds"] == 2
+    assert c["reward_seed_mean"] == pytest.approx(0.75) and c["seed_std"] == pytest.approx(
+        0.354, abs=1e-3
+    )
+    p = primary_contrast(recs, ("avid_id", "vision_only", "test"), ["t"])
+    assert p["diff"] == pytest.approx(0.5) and p["pairs"] == 4 and p["tasks"] == ["t"]
+    # pairs are matched by (seed, rollout seed): seed 1's rollout 101 is a tie (0, 0)
+    assert primary_contrast(recs, ("avid_id", "vision_only", "train"), ["t"]) is None
+    rows = secondary_contrasts(recs, ["vision_only", "scratch", "avid_id"], "avid_id")
+    got = {(r["variant"], r["versus"]): r for r in rows}
+    assert set(got) == {("scratch", "vision_only"), ("avid_id", "vision_only"),
+                        ("avid_id", "scratch")}  # fmt: skip
+    assert got[("avid_id", "scratch")]["diff"] == pytest.approx(0.5)
+    assert all(r["p_holm"] >= r["p"] for r in rows) and not any(r["resolved"] for r in rows)
+    ctrl = [dict(r, audio="shuffled", success=False) for r in recs if r["variant"] == "avid_id"]
+    (row,) = control_contrasts(recs + ctrl, recs, "avid_id")
+    assert row["control"] == "shuffled" and row["diff"] == pytest.approx(0.75)
+    assert row["real"]["successes"] == 3 and row["controlled"]["successes"] == 0
     with pytest.raises(ValueError, match="at least one"):
         cell([])
 
@@ -394,12 +522,12 @@ def test_estimate_extrapolates_measured_unit_costs(tmp_path):
 
     target = Preset(
         name="t", demos={"spatula": 4}, seeds=(0,), epochs=2, rollouts_per_seed=2,
-        duration_s=2.0, ablation_rollouts_per_seed=2, latencies_ms=(0, 100),
+        duration_s=2.0, ablation_rollouts_per_seed=2, latencies_ms=(0, 100), variants=FOUR,
     )  # fmt: skip
     est = estimate(out, target, step_stride=1)
     # demos: 2 start-ups + (6 train-visual + 4 t-SNE test-visual episodes) x 2 s
     assert est["stages_s"]["demos"] == pytest.approx(2 * 4.0 + 10 * 2.0)
-    # 4 variants at 100 % (4 demos -> 960 samples) + scratch at 50 % (480) and 150 % (1440)
+    # 4 variants at 100 % (4 demos -> 960 samples) + avid_id at 50 % (480) and 150 % (1440)
     assert est["counts"]["models"] == 6
     assert est["stages_s"]["train"] == pytest.approx(6 * 3.0 + 2 * 0.01 * (4 * 960 + 480 + 1440))
     assert est["stages_s"]["export"] == pytest.approx(24.0)
@@ -435,11 +563,13 @@ def test_estimate_scales_training_start_up_by_the_steps_a_run_loaded(tmp_path):
     assert u["train_stride_measured"] == 10
     assert u["train_overhead_s"] == pytest.approx(1.0)
     assert u["train_overhead_s_per_sample"] == pytest.approx(0.002)
-    target = Preset(name="t", demos={"spatula": 4}, seeds=(0,), epochs=2, train_step_stride=10)
+    target = Preset(
+        name="t", demos={"spatula": 4}, seeds=(0,), epochs=2, train_step_stride=10, variants=FOUR
+    )
     est = estimate(out, target, step_stride=10)
     from ht_service.evidence.estimate import VAL_FRACTION
 
-    # training steps of the 6 runs: 4 variants at 100 % (4 demos), scratch at 50 % and 150 %
+    # training steps of the 6 runs: 4 variants at 100 % (4 demos), avid_id at 50 % and 150 %
     per_run = [(1 - VAL_FRACTION) * d * 300 for d in (4, 4, 4, 4, 2, 6)]
     want = sum(1.0 + 0.002 * s + 2 * 0.01 * s / 10 for s in per_run)
     assert est["stages_s"]["train"] == pytest.approx(want, abs=0.1)

@@ -46,6 +46,10 @@ class AudioModel:
     adc_bias: float = 2061.0
     adc_scale: float = 2400.0
     # Impacts: impulse size = impact_gain * (approach speed + impact_floor_mps), in volts.
+    # Scale of every contact term (impacts, friction, piezo strain): 1 for real episodes, 0 for
+    # the evidence run's "no contact" audio control (hum, ambient, knocks and noise unchanged,
+    # every random stream drawn as usual).
+    contact_scale: float = 1.0
     impact_gain: float = 6.0
     impact_floor_mps: float = 0.01
     impact_threshold_n: float = 0.5
@@ -406,7 +410,7 @@ class ContactAudioSynth:
 
         # Channels: delayed copies of the contact signal and the knocks with their own gains,
         # the microphone's resonance, plus hum, ambient and noise.
-        contact_ch = self._contact_delays(contact)
+        contact_ch = self._contact_delays(contact * m.contact_scale)
         knock_ch = self._knock_delays(knock) if knock is not None else None
         out = np.empty((n, m.channels))
         for c in range(m.channels):

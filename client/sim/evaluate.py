@@ -54,6 +54,7 @@ def run_policy_episode(
     wrap_source: Callable[[Any], Any] | None = None,
     report_dropped_due: bool = False,
     rerun_path: str | Path | None = None,
+    transform_packet: Callable[[Any], Any] | None = None,
 ) -> EpisodeResult:
     """One closed-loop episode against a running server; returns success, reward and the
     executor's counters in `metrics`. `duration_s` defaults to the task's time limit;
@@ -64,7 +65,9 @@ def run_policy_episode(
     returns the `ChunkSource` the executor reads instead of the streaming client itself
     (audio and frames are still sent, and connection counted, on the client);
     `report_dropped_due` adds the executor's `dropped_due` counter to `metrics`; `rerun_path`
-    logs the episode live to a rerun recording (client.rerun_live)."""
+    logs the episode live to a rerun recording (client.rerun_live); `transform_packet(packet)`
+    replaces each sensor packet before it is streamed, recorded or logged (the evidence run's
+    shuffled-audio control)."""
     from client.executor import Executor
     from client.stream import StreamClient
 
@@ -96,6 +99,8 @@ def run_policy_episode(
 
     def before_tick(_t: float) -> None:
         packet = sens.poll()
+        if transform_packet is not None:
+            packet = transform_packet(packet)
         client.send_packet(packet)
         if live is not None:
             live.log_packet(packet)
@@ -145,6 +150,7 @@ def run_policy_episode(
         if live is not None:
             live.close()
     lat = stats.latency_quantile_s(0.5)
+    rtt50, rtt95 = client.stats.rtt_quantile_ms(0.5), client.stats.rtt_quantile_ms(0.95)
     metrics = {
         **task.metrics(),
         "executed": stats.executed,
@@ -155,6 +161,9 @@ def run_policy_episode(
         "starved_ticks": stats.starved_ticks,
         "connects": client.stats.connects,
         "latency_p50_s": None if lat is None else round(lat, 4),
+        # wall-clock request -> chunk round trips of the streaming client (its last 200)
+        "rtt_wall_p50_ms": None if rtt50 is None else round(rtt50, 2),
+        "rtt_wall_p95_ms": None if rtt95 is None else round(rtt95, 2),
         "safety_interventions": dict(safety.interventions),
         "wall_s": round(time.monotonic() - t_wall, 2),
     }

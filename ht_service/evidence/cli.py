@@ -12,6 +12,8 @@ import sys
 import time
 from pathlib import Path
 
+from ht_service.evidence.presets import PRESETS
+
 __all__ = ["register"]
 
 DEFAULT_PUBLISH = "docs/results.md"
@@ -24,7 +26,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sub = ev.add_subparsers(dest="evidence_command", required=True)
 
     r = sub.add_parser("run", help="demos -> training -> export -> serving -> rollouts -> report")
-    r.add_argument("--preset", choices=("smoke", "compact", "paper"), default="compact")
+    r.add_argument("--preset", choices=tuple(PRESETS), default="compact")
     r.add_argument("--out", required=True, help="run folder (resumable: finished items are kept)")
     r.add_argument(
         "--encoders",
@@ -45,6 +47,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument(
         "--replan", action="store_true", help="accept an OUT folder made with another plan"
     )
+    r.add_argument(
+        "--shard",
+        default="0/1",
+        help="i/n: do every n-th item of each stage from the i-th, so n processes share one OUT "
+        "folder (run the stages in order: demos, then byola,avid, then the rest; the report "
+        "waits for all: run `ht evidence report` after the last)",
+    )
     r.set_defaults(func=_cmd_run)
 
     rep = sub.add_parser("report", help="(re)write the report of a run folder")
@@ -54,7 +63,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     est = sub.add_parser("estimate", help="extrapolate a preset's time from a finished run")
     est.add_argument("out", help="run folder whose timings to use (e.g. the smoke run)")
-    est.add_argument("--preset", choices=("smoke", "compact", "paper"), default="compact")
+    est.add_argument("--preset", choices=tuple(PRESETS), default="compact")
     est.add_argument("--avid", action="store_true", help="count the AVID variants too")
     est.add_argument(
         "--step-stride",
@@ -116,7 +125,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] if args.tasks else None
     stages = [s.strip() for s in args.stages.split(",") if s.strip()] if args.stages else None
     try:
-        pipe = Pipeline(preset, args.out, encoders=args.encoders, tasks=tasks)
+        i, _, n = args.shard.partition("/")
+        if not (i.isdigit() and n.isdigit()):
+            raise ValueError(f"--shard must be i/n (e.g. 0/2), got {args.shard!r}")
+        pipe = Pipeline(
+            preset, args.out, encoders=args.encoders, tasks=tasks, shard=(int(i), int(n))
+        )
     except (ValueError, FileNotFoundError) as exc:
         print(f"ht evidence run: {exc}", file=sys.stderr)
         return 2
@@ -132,6 +146,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"ht evidence run: {exc}", file=sys.stderr)
         return 2
+    if pipe.shard[1] > 1:  # the other shards may still be running: no report yet
+        print(json.dumps({"out": str(pipe.out), "shard": args.shard, "report": None}))
+        return 0
     md = write_report(pipe.out)
     published = _publish(pipe.out, args.publish)
     print(

@@ -90,6 +90,9 @@ def unit_costs(out: str | Path, basis: str = "wall") -> dict[str, Any]:
     # a ratio, start-up included: two noisy points are too few for a line
     work = sum(r["windows"] * r["epochs"] for r in by_rows)
     b_a, b_b = 0.0, (sum(r[col] for r in by_rows) / work if work else 0.0)
+    av_rows = [r for r in by["avid"] if r.get("clips") and r.get("epochs")]
+    av_work = sum(r["clips"] * r["epochs"] for r in av_rows)
+    av_b = sum(r[col] for r in av_rows) / av_work if av_work else 0.0
 
     def mean(stage: str) -> float:
         rows = by[stage]
@@ -116,6 +119,8 @@ def unit_costs(out: str | Path, basis: str = "wall") -> dict[str, Any]:
         "train_stride_measured": run_stride,
         "byola_startup_s": b_a,
         "byola_s_per_window_epoch": b_b,
+        "avid_s_per_clip_epoch": av_b,
+        "bracket_s": mean("brackets"),
         "export_s": mean("export"),
         "serve_start_s": serve_start,
         "tsne_s": mean("tsne"),
@@ -146,10 +151,14 @@ def estimate(
     pipe = Pipeline.__new__(Pipeline)  # the plan only: no folder, no checks of files
     pipe.preset, pipe.tasks = target, tuple(target.demos)
     pipe.has_avid = avid
-    from ht_service.evidence.presets import BASE_VARIANTS, PRETRAINED_VARIANTS
+    pipe.shard = (0, 1)
+    from ht_service.evidence.presets import AUDIOSET_VARIANTS
 
-    pipe.variants = BASE_VARIANTS + (PRETRAINED_VARIANTS if avid else ())
-    pipe.reference = "avid" if avid else "scratch"
+    pipe.variants = tuple(target.variants) + (AUDIOSET_VARIANTS if avid else ())
+    pipe.reference = next(
+        (v for v in ("avid", "avid_id", "scratch") if v in pipe.variants), "vision_only"
+    )
+    pipe.mlp_variant = {"avid": "mlp_fusion", "avid_id": "mlp_id"}.get(pipe.reference)
     steps = u["steps_per_episode"]
     n_eps = sum(target.max_demos(t) + target.tsne_episodes_per_setting for t in pipe.tasks)
     demos_s = 2 * len(pipe.tasks) * u["demo_startup_s"] + n_eps * u["demo_s_per_episode"]
@@ -167,18 +176,30 @@ def estimate(
         for task in pipe.tasks:
             windows = target.n_demos(task) * steps / target.byola_window_stride
             byola_s += u["byola_startup_s"] + u["byola_s_per_window_epoch"] * windows * byola_epochs
+    avid_s = 0.0
+    if any(v in pipe.variants for v in ("avid_id", "frozen_id", "mlp_id")):
+        args = list(target.avid_args)
+        stride = int(args[args.index("--clip-stride") + 1]) if "--clip-stride" in args else 10
+        avid_epochs = target.avid_epochs or 4
+        for task in pipe.tasks:
+            clips = (1 - VAL_FRACTION) * target.n_demos(task) * steps / stride
+            avid_s += u["avid_s_per_clip_epoch"] * clips * avid_epochs
     keys = pipe.eval_keys()
     bundles = {k.run for k in keys}
     sim_s = sum(target.duration_s or TASK_LIMIT_S[k.task] for k in keys)
     eval_s = len(bundles) * u["serve_start_s"] + sim_s * u["rollout_s_per_sim_s"]
     export_s = len(items) * u["export_s"]
     tsne_s = len(pipe.tasks) * u["tsne_s"]
+    n_brackets = 2 * len(pipe.tasks) * len(target.settings) * len(target.seeds)
+    brackets_s = n_brackets * target.rollouts_per_seed * u["bracket_s"]
     stages = {
         "demos": demos_s,
         "byola": byola_s,
+        "avid": avid_s,
         "train": train_s,
         "export": export_s,
         "eval": eval_s,
+        "brackets": brackets_s,
         "tsne": tsne_s,
         "report": 10.0,
     }

@@ -1,5 +1,6 @@
-"""The evidence run: demonstrations -> BYOL-A -> training -> export -> serving -> rollouts ->
-t-SNE -> report, every stage resumable.
+"""The evidence run: demonstrations -> BYOL-A and in-domain AVID pretraining -> training ->
+export -> serving -> rollouts (with audio controls) -> brackets -> t-SNE -> report, every stage
+resumable.
 
 Each stage calls the project's own commands (``ht sim demos``, ``ht train``, ``ht export``,
 ``ht policy tsne`` in subprocesses; BYOL-A through ``python -m ht_service.evidence.jobs byola``,
@@ -7,19 +8,20 @@ which is ``ht train-byola`` plus a window stride; ``uvicorn ht_service:app`` per
 skips what is already complete in OUT, so an interrupted run continues where it stopped:
 
 - demonstrations: counted per task folder (stale ``*.partial`` files of a killed writer removed);
-- BYOL-A / training: a run folder is complete when its ``training.json`` exists; a run with only
-  ``last.pt`` is continued with ``ht train --resume``;
+- BYOL-A / AVID / training: a run folder is complete when its ``training.json`` exists; a
+  training run with only ``last.pt`` is continued with ``--resume``;
 - export: a bundle is complete when its ``manifest.json`` exists;
 - rollouts: one JSON line per rollout in ``rollouts.jsonl`` (appended and flushed one by one),
-  keyed by (task, variant, seed, data %, setting, h, added latency, rollout seed); keys already
-  there are not run again;
+  keyed by (task, variant, seed, data %, setting, h, added latency, rollout seed, audio
+  condition); keys already there are not run again;
 - brackets: the scripted audio-only oracle and blind guess (``client.sim.brackets``) on the main
   comparison's rollout seeds, one JSON line each in ``brackets.jsonl``, keyed likewise.
 
 OUT layout: ``plan.json``, ``timings.jsonl`` (one line per stage item: wall seconds and sizes),
 ``failures.jsonl``, ``rollouts.jsonl``, ``logs/``, ``demos/<task>/{all,d50,d100,d150,tsne}``,
-``byola/<task>/``, ``runs/<task>/<variant>-d<pct>-s<seed>/``, ``bundles/...`` (same names),
-``tsne/<task>.png``, ``report/`` (results.md, plots, CSV, summary.json).
+``byola/<task>/``, ``avid/<task>/`` (in-domain AVID), ``runs/<task>/<variant>-d<pct>-s<seed>/``,
+``bundles/...`` (same names), ``tsne/<task>.png``,
+``report/`` (results.md, plots, CSV, summary.json).
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ht_service.evidence.presets import BASE_VARIANTS, PRETRAINED_VARIANTS, Preset
+from ht_service.evidence.presets import AUDIOSET_VARIANTS, VARIANT_SPECS, Preset
 
 __all__ = ["EvalKey", "Pipeline", "RunItem", "read_jsonl"]
 
@@ -100,6 +102,7 @@ class EvalKey:
     h: int
     added_latency_ms: int
     rollout_seed: int
+    audio: str = "real"  # "real" or one of presets.CONTROLS
 
     @property
     def run(self) -> RunItem:
@@ -115,6 +118,7 @@ class EvalKey:
             "h": self.h,
             "added_latency_ms": self.added_latency_ms,
             "rollout_seed": self.rollout_seed,
+            "audio": self.audio,
         }
 
     @classmethod
@@ -122,6 +126,7 @@ class EvalKey:
         return cls(
             str(r["task"]), str(r["variant"]), int(r["seed"]), int(r["data_pct"]),
             str(r["setting"]), int(r["h"]), int(r["added_latency_ms"]), int(r["rollout_seed"]),
+            str(r.get("audio", "real")),
         )  # fmt: skip
 
 
@@ -159,7 +164,12 @@ class Pipeline:
         encoders: str | Path | None = None,
         tasks: Iterable[str] | None = None,
         log: Callable[[str], None] | None = None,
+        shard: tuple[int, int] = (0, 1),
     ) -> None:
+        i, n = (int(x) for x in shard)
+        if not (n >= 1 and 0 <= i < n):
+            raise ValueError(f"shard must be i/n with 0 <= i < n, got {i}/{n}")
+        self.shard = (i, n)
         self.preset = preset
         self.out = Path(out).resolve()
         self.encoders = Path(encoders).resolve() if encoders else None
@@ -183,8 +193,12 @@ class Pipeline:
                 self.encoders = None
             else:
                 self.has_avid = _avid_in(self.encoders)
-        self.variants = BASE_VARIANTS + (PRETRAINED_VARIANTS if self.has_avid else ())
-        self.reference = "avid" if self.has_avid else "scratch"
+        self.variants = tuple(preset.variants) + (AUDIOSET_VARIANTS if self.has_avid else ())
+        # "Ours": AudioSet AVID when its weights are given, else in-domain AVID
+        self.reference = next(
+            (v for v in ("avid", "avid_id", "scratch") if v in self.variants), "vision_only"
+        )
+        self.mlp_variant = {"avid": "mlp_fusion", "avid_id": "mlp_id"}.get(self.reference)
         self._last_cpu_s: float | None = None
         self.step_stride = 1
         if preset.train_step_stride > 1:
@@ -196,6 +210,12 @@ class Pipeline:
                     f"{preset.train_step_stride}, but `ht train` has no --step-stride: training "
                     "on every step (slower; docs/evidence.md)"
                 )
+
+    def _mine(self, items: Iterable[Any]) -> list[Any]:
+        """This process's share of a stage's items (`--shard i/n`: every n-th from the i-th),
+        so n processes on one OUT folder split a stage between them."""
+        i, n = self.shard
+        return [x for k, x in enumerate(items) if k % n == i]
 
     # -- the plan ------------------------------------------------------------------------------
     def ablation_tasks(self) -> tuple[str, ...]:
@@ -234,8 +254,15 @@ class Pipeline:
                             keys.append(EvalKey(t, ref, s, 100, st, h, 0, rs))
                         for lat in p.latencies_ms:
                             keys.append(EvalKey(t, ref, s, 100, st, p.main_h, int(lat), rs))
-                        if "mlp_fusion" in self.variants:
-                            keys.append(EvalKey(t, "mlp_fusion", s, 100, st, p.main_h, 0, rs))
+                        if self.mlp_variant in self.variants:
+                            keys.append(EvalKey(t, self.mlp_variant, s, 100, st, p.main_h, 0, rs))
+        for t in self.tasks:
+            for c in p.controls:
+                for s in p.seeds:
+                    for st in p.control_settings:
+                        for k in range(p.n_control_rollouts):
+                            rs = p.eval_seed(s, k)
+                            keys.append(EvalKey(t, ref, s, 100, st, p.main_h, 0, rs, c))
         seen: set[EvalKey] = set()
         unique = []
         for key in keys:
@@ -271,13 +298,25 @@ class Pipeline:
     def byola_dir(self, task: str) -> Path:
         return self.out / "byola" / task
 
+    def avid_dir(self, task: str) -> Path:
+        return self.out / "avid" / task
+
+    def donor_files(self, task: str, setting: str) -> list[Path]:
+        """Expert episodes whose audio the "shuffled" control plays instead of a rollout's own:
+        the demonstrations of that visual setting (train: the training demonstrations; test:
+        the t-SNE episodes recorded in the test setting), hidden geometries the rollout seeds
+        never use."""
+        sub = "all" if setting == "train" else "tsne_test_src"
+        return sorted(self.demos_dir(task, sub).glob("*.h5"))
+
     # -- plumbing --------------------------------------------------------------------------------
     def _timing(self, stage: str, name: str, wall_s: float, ok: bool, **extra: Any) -> None:
         append_jsonl(
             self.out / TIMINGS,
             {"stage": stage, "name": name, "wall_s": round(wall_s, 3), "ok": ok,
              "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-             "load1": round(os.getloadavg()[0], 2), **extra},
+             "load1": round(os.getloadavg()[0], 2),
+             **({"shard": "{}/{}".format(*self.shard)} if self.shard[1] > 1 else {}), **extra},
         )  # fmt: skip
 
     def _fail(self, stage: str, name: str, error: str) -> None:
@@ -341,7 +380,7 @@ class Pipeline:
 
     def stage_demos(self) -> None:
         p = self.preset
-        for task in self.tasks:
+        for task in self._mine(self.tasks):
             self._demos(task, "train", self.demos_dir(task), p.max_demos(task), first_seed=0)
             all_files = sorted(self.demos_dir(task).glob("*.h5"))
             for pct in p.data_pcts:
@@ -398,7 +437,7 @@ class Pipeline:
         if "byola" not in self.variants:
             return
         p = self.preset
-        for task in self.tasks:
+        for task in self._mine(self.tasks):
             out = self.byola_dir(task)
             if (out / "training.json").exists():
                 continue
@@ -418,18 +457,77 @@ class Pipeline:
             if not ok:
                 self._fail("byola", task, tail)
 
+    def stage_avid(self) -> None:
+        """In-domain AVID (`ht pretrain avid`) per task, on its 100 % demonstrations plus
+        `avid_play_episodes` unlabelled play episodes (`ht sim play`)."""
+        if not any(VARIANT_SPECS[v][1] == "in-domain" for v in self.variants):
+            return
+        p = self.preset
+        for task in self._mine(self.tasks):
+            out = self.avid_dir(task)
+            if (out / "training.json").exists():
+                continue
+            src = self.demos_dir(task, "d100")
+            if p.avid_play_episodes > 0:
+                play = self.demos_dir(task, "play")
+                self._play(task, play, p.avid_play_episodes)
+                src = self.demos_dir(task, "avid_src")
+                self._link_subset(
+                    src, sorted(self.demos_dir(task, "d100").glob("*.h5")) + sorted(
+                        play.glob("*.h5"))
+                )  # fmt: skip
+            args = ["pretrain", "avid", "--episodes", str(src), "--out", str(out),
+                    "--config", p.avid_config, "--threads", str(p.threads), "--no-progress",
+                    *p.avid_args]  # fmt: skip
+            if p.avid_epochs:
+                args += ["--epochs", str(p.avid_epochs)]
+            if (out / "last.pt").exists():
+                args.append("--resume")
+            self.log(f"[evidence] pretrain avid {task}")
+            ok, wall, tail = self._ht(args, f"avid-{task}")
+            rec = _read_json(out / "training.json")
+            self._timing("avid", task, wall, ok, cpu_s=self._last_cpu_s,
+                         clips=rec.get("n_train_clips"), epochs=rec.get("epochs_completed"),
+                         retrieval_before=rec.get("retrieval_before"),
+                         retrieval_after=rec.get("retrieval_after"))  # fmt: skip
+            if not ok:
+                self._fail("avid", task, tail)
+
+    def _play(self, task: str, folder: Path, n: int) -> None:
+        folder.mkdir(parents=True, exist_ok=True)
+        for stale in folder.glob("*.partial"):
+            stale.unlink()
+        missing = n - len(list(folder.glob("*.h5")))
+        if missing <= 0:
+            return
+        h, w = self.preset.render
+        args = ["sim", "play", "--task", task, "-n", str(n), "--out", str(folder),
+                "--seed", "20000", "--render", f"{h}x{w}"]  # fmt: skip
+        ok, wall, tail = self._ht(args, f"play-{task}")
+        self._timing("play", task, wall, ok, cpu_s=self._last_cpu_s, episodes=missing)
+        if not ok:
+            self._fail("play", task, tail)
+            raise RuntimeError(f"ht sim play failed for {task}; see logs/play-{task}.log")
+
     def stage_train(self) -> None:
         p = self.preset
-        for item in self.run_items():
+        for item in self._mine(self.run_items()):
             out = self.run_dir(item)
             if (out / "training.json").exists():
                 continue
-            if item.variant == "byola" and not (self.byola_dir(item.task) / "byola.pt").exists():
+            train_variant, weights = VARIANT_SPECS[item.variant]
+            byola = self.byola_dir(item.task) / "byola.pt"
+            in_domain = self.avid_dir(item.task) / "encoders.safetensors"
+            if weights == "byola" and not byola.exists():
                 self._fail("train", f"{item.task}/{item.name}", "no BYOL-A weights (byola stage)")
+                continue
+            if weights == "in-domain" and not in_domain.exists():
+                self._fail("train", f"{item.task}/{item.name}", "no in-domain AVID weights "
+                           "(avid stage)")  # fmt: skip
                 continue
             episodes = self.demos_dir(item.task, f"d{item.data_pct}")
             args = ["train", "--episodes", str(episodes), "--out", str(out),
-                    "--config", p.model_config, "--variant", item.variant,
+                    "--config", p.model_config, "--variant", train_variant,
                     "--seed", str(item.seed), "--no-progress",
                     "--threads", str(p.threads)]  # fmt: skip
             for flag, value in (("--epochs", p.epochs), ("--batch-size", p.batch_size),
@@ -438,10 +536,14 @@ class Pipeline:
                     args += [flag, str(value)]
             if self.step_stride > 1:
                 args += ["--step-stride", str(self.step_stride)]
-            if self.encoders is not None:
+            if weights == "in-domain":
+                # the run's own AVID audio; with a converted AudioSet/R3M file as well, its
+                # audio part would clash, so in-domain rows keep a random vision encoder
+                args += ["--encoders", str(in_domain)]
+            elif self.encoders is not None:
                 args += ["--encoders", str(self.encoders)]
-            if item.variant == "byola":
-                args += ["--byola", str(self.byola_dir(item.task) / "byola.pt")]
+            if weights == "byola":
+                args += ["--byola", str(byola)]
             if (out / "last.pt").exists():
                 args.append("--resume")
             self.log(f"[evidence] train {item.task}/{item.name}")
@@ -456,7 +558,7 @@ class Pipeline:
                 self._fail("train", f"{item.task}/{item.name}", tail)
 
     def stage_export(self) -> None:
-        for item in self.run_items():
+        for item in self._mine(self.run_items()):
             run, bundle = self.run_dir(item), self.bundle_dir(item)
             if (bundle / "manifest.json").exists() or not (run / "training.json").exists():
                 continue
@@ -482,7 +584,7 @@ class Pipeline:
 
         tasks: dict[str, Any] = {}
         try:
-            for item, keys in pending.items():
+            for item, keys in self._mine(list(pending.items())):
                 bundle = self.bundle_dir(item)
                 if not (bundle / "manifest.json").exists():
                     self._fail("eval", f"{item.task}/{item.name}", "no bundle (train/export)")
@@ -516,9 +618,11 @@ class Pipeline:
                 task.close()
 
     def _one_rollout(self, rollout: Callable, task: Any, url: str, key: EvalKey) -> None:
+        donors = self.donor_files(key.task, key.setting) if key.audio == "shuffled" else None
         r = rollout(
             task, key.rollout_seed, key.setting, url, h=key.h,
             added_latency_ms=key.added_latency_ms, duration_s=self.preset.duration_s,
+            audio=key.audio, donors=donors,
         )  # fmt: skip
         m = r.get("metrics", {})
         record = {
@@ -529,6 +633,9 @@ class Pipeline:
             "sim_time_s": r.get("sim_time_s"),
             "wall_s": r.get("rollout_wall_s"),
             "latency_p50_s": m.get("latency_p50_s"),
+            "rtt_wall_p50_ms": m.get("rtt_wall_p50_ms"),
+            "rtt_wall_p95_ms": m.get("rtt_wall_p95_ms"),
+            "audio_donor": r.get("audio_donor"),
             "executed": m.get("executed"),
             "dropped_due": m.get("dropped_due"),
             "dropped_late": m.get("dropped_late"),
@@ -568,7 +675,7 @@ class Pipeline:
 
         tasks: dict[str, Any] = {}
         try:
-            for t, st, b, s, rs in todo:
+            for t, st, b, s, rs in self._mine(todo):
                 if t not in tasks:
                     tasks[t] = make_task(t, render_size=None)
                 t0 = time.monotonic()
@@ -590,7 +697,7 @@ class Pipeline:
 
     def stage_tsne(self) -> None:
         p = self.preset
-        for task in self.tasks:
+        for task in self._mine(self.tasks):
             png = self.out / "tsne" / f"{task}.png"
             run = self.run_dir(RunItem(task, self.reference, p.seeds[0]))
             if png.exists() or not (run / "training.json").exists():
@@ -604,7 +711,7 @@ class Pipeline:
             if not ok:
                 self._fail("tsne", task, tail)
 
-    STAGES = ("demos", "byola", "train", "export", "eval", "brackets", "tsne")
+    STAGES = ("demos", "byola", "avid", "train", "export", "eval", "brackets", "tsne")
 
     def run(self, *, stages: Iterable[str] | None = None, replan: bool = False) -> None:
         chosen = tuple(stages) if stages is not None else self.STAGES
@@ -612,18 +719,19 @@ class Pipeline:
         if bad:
             raise ValueError(f"stages must be among {self.STAGES}, got {bad}")
         self.stage_plan(replan=replan)
-        t_run = time.monotonic()
+        t_run, t_started = time.monotonic(), time.time()
         for stage in self.STAGES:
             if stage not in chosen:
                 continue
-            t0 = time.monotonic()
+            t0, started = time.monotonic(), time.time()
             self.log(f"[evidence] stage {stage}")
             getattr(self, f"stage_{stage}")()
-            self._timing("stage", stage, time.monotonic() - t0, True)
+            self._timing("stage", stage, time.monotonic() - t0, True, started=round(started, 1))
         # one row per invocation: a resumed run's report adds them up
         self._timing(
-            "run", ",".join(s for s in self.STAGES if s in chosen), time.monotonic() - t_run, True
-        )
+            "run", ",".join(s for s in self.STAGES if s in chosen), time.monotonic() - t_run, True,
+            started=round(t_started, 1),
+        )  # fmt: skip
 
 
 def _cpu_children() -> float:

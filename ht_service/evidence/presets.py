@@ -3,9 +3,11 @@
 - ``smoke``: the whole pipeline end to end in minutes (tiny model, a handful of demonstrations,
   one epoch, one seed, a few short rollouts, small renders). Its numbers are not evidence: it
   checks that every stage runs and that the report is produced.
-- ``compact``: the documented CPU run (docs/evidence.md gives its measured/extrapolated time):
-  the paper's demonstration counts, 3 seeds, >= 20 rollouts per task, setting and variant,
-  the tiny model at 96 x 128 renders.
+- ``compact``: the quick CPU check (docs/evidence.md gives its measured/extrapolated time):
+  the paper's demonstration counts for two tasks, 3 seeds, the tiny model at 96 x 128 renders.
+- ``cpu``: the CPU run of the statistics the report's verdict needs: all three tasks, 5
+  training seeds and few rollouts per seed (the seed is where the variance lives), in-domain
+  AVID pretraining, the audio controls; its time on 2 cores is in docs/evidence.md.
 - ``paper``: the paper-size network and recipe (100 epochs, patience 15, batch 64, BYOL-A 100
   epochs at batch 1024), 480 x 640 renders, 60 rollouts per cell: for a GPU machine.
 """
@@ -16,12 +18,40 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["BASE_VARIANTS", "PRESETS", "PRETRAINED_VARIANTS", "Preset", "get_preset"]
+__all__ = [
+    "AUDIOSET_VARIANTS",
+    "BASE_VARIANTS",
+    "CONTROLS",
+    "PRESETS",
+    "VARIANT_SPECS",
+    "Preset",
+    "get_preset",
+]
 
-# Always trained; `avid` and `frozen_audio` need the AVID audio weights (ht policy
-# convert-weights), which no machine here can download.
-BASE_VARIANTS = ("vision_only", "scratch", "byola", "mlp_fusion")
-PRETRAINED_VARIANTS = ("avid", "frozen_audio")
+# The evidence run's variants: name -> (`ht train --variant`, where its audio weights come
+# from). "in-domain": `ht pretrain avid` on the task's own recordings (the pipeline's avid
+# stage); "audioset": the converted AudioSet AVID checkpoint (`--encoders`, paper network only:
+# no machine here can download it); "byola": the pipeline's BYOL-A stage; None: random init.
+VARIANT_SPECS: dict[str, tuple[str, str | None]] = {
+    "vision_only": ("vision_only", None),
+    "scratch": ("scratch", None),
+    "byola": ("byola", "byola"),
+    "avid_id": ("avid", "in-domain"),
+    "frozen_id": ("frozen_audio", "in-domain"),
+    "mlp_id": ("mlp_fusion", "in-domain"),
+    "avid": ("avid", "audioset"),
+    "frozen_audio": ("frozen_audio", "audioset"),
+    "mlp_fusion": ("mlp_fusion", "audioset"),
+}
+# Trained in every run (the in-domain AVID weights come from the run's own avid stage).
+BASE_VARIANTS = ("vision_only", "scratch", "byola", "avid_id", "frozen_id", "mlp_id")
+# Added when `--encoders` holds AudioSet AVID weights (paper network).
+AUDIOSET_VARIANTS = ("avid", "frozen_audio", "mlp_fusion")
+# Evaluation-time audio conditions besides the real audio: "shuffled" plays the audio of a
+# different expert episode (another hidden geometry) in place of the rollout's own; "no_contact"
+# synthesises the rollout's audio with every contact term at zero (hum, ambient, knocks and
+# noise stay). A policy that uses the contact sound must lose success under both.
+CONTROLS = ("shuffled", "no_contact")
 
 # The paper's demonstration counts: flipping 40, scooping 60, zipping 50, for the simulated
 # tasks patterned on them (docs/sim.md).
@@ -49,6 +79,21 @@ class Preset:
     byola_batch_size: int | None = None
     byola_window_stride: int = 1  # one BYOL-A window every n control steps
     seeds: tuple[int, ...] = (0, 1, 2)
+    variants: tuple[str, ...] = BASE_VARIANTS
+    # in-domain AVID (`ht pretrain avid`) on the task's 100 % demonstrations plus
+    # `avid_play_episodes` unlabelled `ht sim play` episodes; `avid_args` are its flags
+    avid_config: str = "tiny"
+    avid_epochs: int | None = None
+    avid_play_episodes: int = 0
+    avid_args: tuple[str, ...] = ()
+    # the one contrast fixed before the run: (variant, versus, visual setting), pooled over the
+    # run's tasks; every other contrast in the report is corrected for multiplicity (Holm)
+    primary: tuple[str, str, str] = ("avid_id", "vision_only", "test")
+    bootstrap_reps: int = 10_000
+    # audio controls (CONTROLS) on the reference variant, every training seed
+    controls: tuple[str, ...] = CONTROLS
+    control_settings: tuple[str, ...] = ("test",)
+    control_rollouts_per_seed: int | None = None  # None: rollouts_per_seed
     settings: tuple[str, ...] = ("train", "test")
     rollouts_per_seed: int = 7  # per task, setting, variant and training seed
     duration_s: float | None = None  # None: the task's own time limit
@@ -80,10 +125,29 @@ class Preset:
             raise ValueError("rollouts per seed must be >= 1")
         if not set(self.ablation_seeds) <= set(self.seeds):
             raise ValueError(f"ablation_seeds {self.ablation_seeds} not in seeds {self.seeds}")
+        bad = [v for v in self.variants if v not in VARIANT_SPECS or v in AUDIOSET_VARIANTS]
+        if bad or "vision_only" not in self.variants:
+            raise ValueError(
+                f"Preset.variants must include vision_only and be among {BASE_VARIANTS}, got "
+                f"{self.variants}"
+            )
+        if self.primary[0] not in VARIANT_SPECS or self.primary[1] not in VARIANT_SPECS:
+            raise ValueError(f"Preset.primary names unknown variants: {self.primary}")
+        if self.primary[2] not in self.settings:
+            raise ValueError(f"Preset.primary's setting must be in {self.settings}")
+        if bad := [c for c in self.controls if c not in CONTROLS]:
+            raise ValueError(f"Preset.controls must be among {CONTROLS}, got {bad}")
+        if self.avid_config not in ("tiny", "paper"):
+            raise ValueError(f"Preset.avid_config must be tiny or paper, got {self.avid_config}")
 
     def n_demos(self, task: str, pct: int = 100) -> int:
         """Demonstrations for `task` at `pct` % of the 100 % count (at least 2)."""
         return max(2, round(self.demos[task] * pct / 100))
+
+    @property
+    def n_control_rollouts(self) -> int:
+        n = self.control_rollouts_per_seed
+        return self.rollouts_per_seed if n is None else n
 
     def max_demos(self, task: str) -> int:
         return max(self.n_demos(task, p) for p in self.data_pcts)
@@ -101,6 +165,15 @@ class Preset:
         return dataclasses.replace(self, **changes)
 
 
+# In-domain AVID on 2 cores (docs/training.md): AVID's own recipe (NCE, uniform negatives) did
+# not leave chance retrieval in the epochs that fit; InfoNCE with half the negatives from the
+# clip's own episode and an in-batch term did.
+AVID_CPU_ARGS = (
+    "--clip-stride", "10", "--video-width", "16", "--negatives", "256", "--loss", "infonce",
+    "--same-episode-negatives", "0.5", "--in-batch-weight", "1", "--retrieval-n", "100",
+)  # fmt: skip
+
+
 PRESETS: dict[str, Preset] = {
     "smoke": Preset(
         name="smoke",
@@ -110,6 +183,8 @@ PRESETS: dict[str, Preset] = {
         batch_size=32,
         byola_epochs=1,
         byola_window_stride=4,
+        avid_epochs=1,
+        avid_args=("--clip-stride", "15", "--retrieval-n", "8"),
         seeds=(0,),
         rollouts_per_seed=1,
         duration_s=4.0,
@@ -128,14 +203,33 @@ PRESETS: dict[str, Preset] = {
         train_step_stride=10,
         byola_epochs=2,
         byola_window_stride=10,
+        avid_epochs=10,
+        avid_args=AVID_CPU_ARGS,
         rollouts_per_seed=7,
         ablation_rollouts_per_seed=10,
+    ),
+    "cpu": Preset(
+        name="cpu",
+        epochs=4,
+        batch_size=32,
+        patience=4,
+        train_step_stride=10,
+        byola_epochs=2,
+        byola_window_stride=10,
+        avid_epochs=10,
+        avid_args=AVID_CPU_ARGS,
+        seeds=(0, 1, 2, 3, 4),
+        rollouts_per_seed=3,
+        data_pcts=(50, 100),
+        ablation_rollouts_per_seed=6,
     ),
     "paper": Preset(
         name="paper",
         render=(480, 640),
         model_config="paper",
-        seeds=(0, 1, 2),
+        avid_config="paper",
+        avid_play_episodes=100,
+        seeds=(0, 1, 2, 3, 4),
         rollouts_per_seed=20,
         ablation_seeds=(0, 1, 2),
         ablation_settings=("train", "test"),

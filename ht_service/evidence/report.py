@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import shutil
 import time
 from collections import defaultdict
@@ -18,15 +17,22 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from ht_service.evidence.analysis import (
+    cell_stats,
+    control_contrasts,
+    outcomes,
+    pairs,
+    primary_contrast,
+    secondary_contrasts,
+)
 from ht_service.evidence.pipeline import BRACKETS, FAILURES, ROLLOUTS, TIMINGS, read_jsonl
-from ht_service.evidence.stats import Z95, mean_std, seed_spread, wilson_interval
+from ht_service.evidence.stats import holm as holm_adjust
+from ht_service.evidence.stats import mean_std, paired_difference, seed_spread, wilson_interval
 
 __all__ = [
     "PAPER_TABLE_I",
     "Cell",
     "cell",
-    "claim_check",
-    "diff_interval",
     "load_run",
     "write_report",
 ]
@@ -44,10 +50,25 @@ PAPER_TABLE_I = {
         "reward": (None, 2.5, 4.4),
     },
 }
-# The simulated tasks are patterned on the paper's first two (docs/sim.md).
+# The simulated tasks are patterned on the paper's three (docs/sim.md).
 SIM_TO_PAPER = {"spatula": "flipping", "spoon": "scooping", "zipper": "zipping"}
-VARIANT_ORDER = ("vision_only", "scratch", "byola", "mlp_fusion", "avid", "frozen_audio")
-AUDIO_VARIANTS = ("scratch", "byola", "mlp_fusion", "avid", "frozen_audio")
+VARIANT_ORDER = (
+    "vision_only", "scratch", "byola", "avid_id", "frozen_id", "mlp_id", "avid", "frozen_audio",
+    "mlp_fusion",
+)  # fmt: skip
+AUDIO_VARIANTS = VARIANT_ORDER[1:]
+# Table I's rows: the run's variant -> (label, the paper's row it corresponds to)
+TABLE_ROWS = (
+    ("avid_id", "Ours (in-domain AVID)", "avid"),
+    ("avid", "Ours (AudioSet AVID)", "avid"),
+    ("byola", "BYOL-A", "byola"),
+    ("scratch", "Scratch", "scratch"),
+    ("vision_only", "Vision-Only", "vision_only"),
+    ("frozen_id", "Frozen (in-domain AVID)", None),
+    ("frozen_audio", "Frozen (AudioSet AVID)", None),
+    ("mlp_id", "MLP (in-domain AVID)", None),
+    ("mlp_fusion", "MLP (AudioSet AVID)", None),
+)
 
 
 class Cell(dict):
@@ -84,18 +105,6 @@ def cell(records: Sequence[dict[str, Any]]) -> Cell:
     )
 
 
-def diff_interval(k1: int, n1: int, k2: int, n2: int, z: float = Z95) -> tuple[float, float]:
-    """Newcombe's hybrid score interval (method 10) for p1 - p2, built from the two Wilson
-    intervals: the interval the report uses to say whether one variant beats another."""
-    p1, p2 = k1 / n1, k2 / n2
-    l1, u1 = wilson_interval(k1, n1, z)
-    l2, u2 = wilson_interval(k2, n2, z)
-    d = p1 - p2
-    lo = d - math.sqrt((p1 - l1) ** 2 + (u2 - p2) ** 2)
-    hi = d + math.sqrt((u1 - p1) ** 2 + (p2 - l2) ** 2)
-    return max(-1.0, lo), min(1.0, hi)
-
-
 # -- loading -------------------------------------------------------------------------------------
 def load_run(out: str | Path) -> dict[str, Any]:
     """plan.json, rollouts, timings and failures of an evidence OUT folder."""
@@ -127,7 +136,8 @@ def _main_records(run: dict[str, Any]) -> list[dict[str, Any]]:
     return [
         r
         for r in run["rollouts"]
-        if r["data_pct"] == 100
+        if r.get("audio", "real") == "real"
+        and r["data_pct"] == 100
         and r["h"] == pre["main_h"]
         and r["added_latency_ms"] == 0
         and (r["seed"], r["rollout_seed"]) in allowed
@@ -145,7 +155,8 @@ def _ablation_records(run: dict[str, Any]) -> list[dict[str, Any]]:
     return [
         r
         for r in run["rollouts"]
-        if r["task"] in tasks
+        if r.get("audio", "real") == "real"
+        and r["task"] in tasks
         and r["setting"] in pre["ablation_settings"]
         and (r["seed"], r["rollout_seed"]) in allowed
     ]
@@ -162,62 +173,6 @@ def _variants(plan: dict[str, Any]) -> list[str]:
     return [v for v in VARIANT_ORDER if v in plan["variants"]]
 
 
-# -- the claim -----------------------------------------------------------------------------------
-def claim_check(main: Sequence[dict[str, Any]], variants: Sequence[str]) -> list[dict[str, Any]]:
-    """Per task and setting: each audio variant's success minus vision-only's, with Newcombe's
-    95 % interval, and a verdict the report prints as it is."""
-    out = []
-    groups = _group(main, ("task", "setting", "variant"))
-    for task, setting in sorted({(t, s) for t, s, _ in groups}):
-        vo = groups.get((task, setting, "vision_only"))
-        if not vo:
-            continue
-        kv, nv = sum(r["success"] for r in vo), len(vo)
-        rows = []
-        for v in variants:
-            rs = groups.get((task, setting, v))
-            if v == "vision_only" or not rs:
-                continue
-            ka, na = sum(r["success"] for r in rs), len(rs)
-            lo, hi = diff_interval(ka, na, kv, nv)
-            rows.append({"variant": v, "diff": ka / na - kv / nv, "ci95": (lo, hi), "n": na})
-        if not rows:
-            continue
-        best = max(rows, key=lambda x: x["diff"])
-        if kv == 0 and all(r["diff"] == 0 for r in rows):
-            verdict = (
-                "no policy succeeded in this cell, with or without audio: the comparison says "
-                "nothing here"
-            )
-        elif best["ci95"][0] > 0:
-            verdict = (
-                f"audio helps: {best['variant']} beats vision-only by "
-                f"{100 * best['diff']:+.1f} points, 95 % interval above zero"
-            )
-        elif best["diff"] <= 0:
-            verdict = (
-                "no audio variant beats vision-only here: either the task leaks the hidden "
-                "contact to the camera (change the task, not the metric) or the policies did "
-                "not learn to use the audio at this training budget"
-            )
-        else:
-            verdict = (
-                f"inconclusive: best audio variant {best['variant']} is "
-                f"{100 * best['diff']:+.1f} points above vision-only, but the 95 % interval "
-                "includes zero at this number of rollouts"
-            )
-        out.append(
-            {
-                "task": task,
-                "setting": setting,
-                "vision_only": kv / nv,
-                "rows": rows,
-                "verdict": verdict,
-            }
-        )
-    return out
-
-
 # -- formatting ----------------------------------------------------------------------------------
 def _pct(x: float) -> str:
     return f"{100 * x:.1f}"
@@ -228,17 +183,34 @@ def _fmt_cell(c: Cell) -> str:
     return f"{_pct(c['success_rate'])} [{_pct(lo)}, {_pct(hi)}]"
 
 
-def _fmt_vs_main(c: Cell, main: Cell | None, is_main: bool) -> str:
-    """An ablation row against the main-setting row: success difference in points with
-    Newcombe's 95 % interval, starred when the interval excludes zero."""
+def _fmt_vs_main(
+    rows: Sequence[dict[str, Any]], main: Sequence[dict[str, Any]] | None, is_main: bool
+) -> str:
+    """An ablation row against the main-setting row on the same training and rollout seeds:
+    the paired success difference in points with its bootstrap 95 % interval (seeds, then
+    rollouts), starred when the interval excludes zero."""
     if is_main:
         return "(main)"
-    if main is None:
+    pr = pairs(outcomes(rows), outcomes(main)) if main else {}
+    if not pr:
         return "-"
-    lo, hi = diff_interval(c["successes"], c["n"], main["successes"], main["n"])
-    d = c["success_rate"] - main["success_rate"]
-    star = "*" if lo > 0 or hi < 0 else ""
-    return f"{100 * d:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]{star}"
+    d = paired_difference([pr], seed=4)
+    star = "*" if d["low"] > 0 or d["high"] < 0 else ""
+    return f"{100 * d['diff']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]{star}"
+
+
+def _fmt_h(c: dict[str, Any]) -> str:
+    lo, hi = c["ci95"]
+    return f"{_pct(c['rate'])} [{_pct(lo)}, {_pct(hi)}]"
+
+
+def _fmt_per_seed(c: dict[str, Any]) -> str:
+    return " ".join(f"{k}/{n}" for k, n in c["per_seed"].values())
+
+
+def _fmt_diff(d: dict[str, Any], holm: bool = True) -> str:
+    out = f"{100 * d['diff']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]"
+    return out + (f", p = {d['p']:.3f}" + (f" (Holm {d['p_holm']:.3f})" if holm else ""))
 
 
 def _fmt_seed(c: Cell) -> str:
@@ -334,29 +306,368 @@ def _ablation_panel(ax: Any, title: str, rows: list[tuple[str, Cell]]) -> None:
     ax.set_title(title, fontsize=9)
 
 
+# -- sections ------------------------------------------------------------------------------------
+def _verdict(d: dict[str, Any], a: str, b: str) -> str:
+    if d["low"] > 0:
+        return f"**{a} beats {b}**: the 95 % interval is above zero"
+    if d["high"] < 0:
+        return f"**{b} beats {a}**: the 95 % interval is below zero"
+    return (
+        f"**not resolved**: the 95 % interval includes zero, so this run cannot tell {a} from "
+        f"{b} (the estimate's sign is not evidence)"
+    )
+
+
+def _pretraining_section(run: dict[str, Any], assets: Path, summary: dict[str, Any]) -> list[str]:
+    """In-domain AVID's held-out audio -> video retrieval, per task (the pretraining's sanity
+    check), from OUT/avid/<task>/training.json, copied beside the report."""
+    recs = {}
+    for task in run["plan"]["tasks"]:
+        path = run["out"] / "avid" / task / "training.json"
+        if path.is_file():
+            recs[task] = json.loads(path.read_text())
+    if not recs:
+        return []
+    (assets / "pretraining.json").write_text(json.dumps(_jsonable(recs), indent=2))
+    summary["pretraining"] = recs
+    out = [
+        "## In-domain AVID pretraining",
+        "",
+        "`ht pretrain avid` on each task's 100 % demonstrations (their labels unused): held-out "
+        "audio -> video retrieval among N clips of held-out episodes, before and after "
+        f"training (`{assets.name}/pretraining.json`). Chance is 1/N (top-1) and 5/N (top-5).",
+        "",
+    ]
+    rows = []
+    for task, r in recs.items():
+        before = (r.get("retrieval_before") or {}).get("audio_to_video") or {}
+        after = (r.get("retrieval_after") or {}).get("audio_to_video") or {}
+
+        def f(d: dict[str, Any], k: str) -> str:
+            return f"{100 * d[k]:.1f}" if k in d else "-"
+
+        rows.append(
+            [
+                task,
+                r.get("n_train_episodes"),
+                r.get("n_train_clips"),
+                r.get("epochs_completed"),
+                r.get("n_retrieval_clips"),
+                f(before, "top1"),
+                f(after, "top1"),
+                f(after, "top5"),
+                f(after, "chance_top1"),
+                f(after, "chance_top5"),
+            ]
+        )
+    out.append(
+        _md_table(
+            [
+                "task",
+                "episodes",
+                "clips",
+                "epochs",
+                "held-out clips",
+                "top-1 % before",
+                "top-1 % after",
+                "top-5 % after",
+                "chance top-1 %",
+                "chance top-5 %",
+            ],
+            rows,
+        )
+    )
+    out.append("")
+    return out
+
+
+def _contrast_sections(
+    run: dict[str, Any],
+    main: list[dict[str, Any]],
+    variants: Sequence[str],
+    ref: str,
+    summary: dict[str, Any],
+) -> list[str]:
+    pre, plan = run["plan"]["preset"], run["plan"]
+    reps = int(pre.get("bootstrap_reps", 10_000))
+    primary = tuple(pre.get("primary") or ("avid_id", "vision_only", "test"))
+    a, b, setting = primary
+    tasks = plan["tasks"]
+    out = ["## The primary contrast (fixed before the run)", ""]
+    prim = primary_contrast(main, primary, tasks, reps)
+    summary["primary"] = prim
+    if prim is None:
+        out += [
+            f"`{a}` vs `{b}` on {setting} visuals: not computable, one of them has no "
+            "rollouts on shared seeds in this run.",
+            "",
+        ]
+    else:
+        out += [
+            f"`{a}` minus `{b}`, {setting} visuals, paired on the shared (training seed, rollout "
+            f"seed) keys and pooled over {', '.join(prim['tasks'])} (each task resampled "
+            f"separately; the estimate is the mean of the task differences): "
+            f"**{100 * prim['diff']:+.1f} points [{100 * prim['low']:+.1f}, "
+            f"{100 * prim['high']:+.1f}]**, two-sided bootstrap p = {prim['p']:.3f} "
+            f"({prim['pairs']} pairs, {prim['seeds']} seed-task groups, {reps} resamples). "
+            f"{_verdict(prim, a, b)}. This is the one contrast the preset fixed in advance "
+            "(`Preset.primary`), so it is reported at the 95 % level without correction.",
+            "",
+        ]
+    sec = secondary_contrasts(main, variants, ref, reps)
+    pooled = []
+    for versus in ("scratch", "byola"):
+        for st in pre["settings"]:
+            if versus in variants and ref != versus and (ref, versus, st) != primary:
+                d = primary_contrast(main, (ref, versus, st), tasks, reps)
+                if d is not None:
+                    pooled.append(
+                        {
+                            "task": "all (pooled)",
+                            "variant": ref,
+                            "versus": versus,
+                            **{
+                                k: v
+                                for k, v in d.items()
+                                if k not in ("variant", "versus", "tasks")
+                            },
+                        }
+                    )
+    family = sec + pooled
+    if family:
+        adj = holm_adjust([r["p"] for r in family])
+        for r, p in zip(family, adj, strict=True):
+            r["p_holm"], r["resolved"] = p, p < 0.05
+    summary["secondary"] = family
+    out += [
+        "## Secondary contrasts (Holm-corrected)",
+        "",
+        "Every audio variant minus vision-only, and the reference `" + ref + "` minus scratch "
+        "and minus BYOL-A (per task, and pooled over tasks), each paired on shared seeds "
+        "with the bootstrap's 95 % interval and two-sided p; the p values of this whole table "
+        "are adjusted together with **Holm's step-down method** (family-wise error 5 %, no "
+        "independence assumed). *Resolved* = Holm-adjusted p < 0.05.",
+        "",
+    ]
+    rows = [
+        [
+            r["task"],
+            r["setting"],
+            f"{r['variant']} - {r['versus']}",
+            f"{100 * r['diff']:+.1f} [{100 * r['low']:+.1f}, {100 * r['high']:+.1f}]",
+            f"{r['p']:.3f}",
+            f"{r['p_holm']:.3f}",
+            "yes" if r["resolved"] else "no",
+        ]
+        for r in family
+    ]
+    if rows:
+        out.append(
+            _md_table(
+                ["task", "visuals", "contrast", "points [95 %]", "p", "p (Holm)", "resolved"], rows
+            )
+        )
+    else:
+        out.append("No pair of variants shares rollouts in this run.")
+    out.append("")
+    return out
+
+
+def _control_section(
+    run: dict[str, Any],
+    main: list[dict[str, Any]],
+    ref: str,
+    bracket_cells: dict[tuple, Cell],
+    hcells: dict[tuple, dict[str, Any]],
+    summary: dict[str, Any],
+) -> list[str]:
+    pre = run["plan"]["preset"]
+    reps = int(pre.get("bootstrap_reps", 10_000))
+    rows_c = control_contrasts(run["rollouts"], main, ref, reps)
+    summary["controls"] = rows_c
+    if not rows_c:
+        return []
+    out = [
+        "## Audio controls: does the policy use the contact sound?",
+        "",
+        f"The reference variant `{ref}` rolled out with its own audio, with the audio of "
+        "another expert episode in its place (*shuffled*: same task and visual setting, another "
+        "hidden geometry, sample for sample), and with the contact terms of the synthesis set "
+        "to zero (*no contact*: motor hum, room, knocks and noise unchanged), on the same "
+        "training and rollout seeds; vision-only and the scripted brackets beside it. 'real - "
+        "this' is the paired difference with its 95 % interval; the p values of the controls "
+        "are Holm-adjusted as one family. A policy that hears the contact loses success under "
+        "both controls; one that does not is unaffected.",
+        "",
+    ]
+    rows = []
+    for (task, st), group in _group(rows_c, ("task", "setting")).items():
+        real = group[0]["real"]
+        rows.append(
+            [task, st, f"{ref}, real audio", real["n"], _fmt_h(real), _fmt_per_seed(real), "-"]
+        )
+        for r in group:
+            c = r["controlled"]
+            rows.append(
+                [
+                    task,
+                    st,
+                    f"{ref}, {r['control'].replace('_', ' ')}",
+                    c["n"],
+                    _fmt_h(c),
+                    _fmt_per_seed(c),
+                    _fmt_diff(r),
+                ]
+            )
+        keys = {(s, rs) for r in group for s, rs in _keys(r)}
+        vo = [
+            x
+            for x in main
+            if x["task"] == task
+            and x["setting"] == st
+            and x["variant"] == "vision_only"
+            and (int(x["seed"]), int(x["rollout_seed"])) in keys
+        ]
+        if vo:
+            c = cell_stats(vo, reps)
+            rows.append([task, st, "vision_only", c["n"], _fmt_h(c), _fmt_per_seed(c), "-"])
+        for b in ("oracle", "blind"):
+            bc = bracket_cells.get((task, st, b))
+            if bc is not None:
+                rows.append([task, st, f"*{b} (scripted)*", bc["n"], _fmt_cell(bc), "-", "-"])
+    out.append(
+        _md_table(
+            [
+                "task",
+                "visuals",
+                "condition",
+                "rollouts",
+                "success % [95 %]",
+                "per seed",
+                "real - this (points [95 %], p)",
+            ],
+            rows,
+        )
+    )
+    out.append("")
+    return out
+
+
+def _keys(row: dict[str, Any]) -> list[tuple[int, int]]:
+    return [(int(s), int(rs)) for s, rs in row.get("keys", [])]
+
+
+def _latency_section(
+    run: dict[str, Any], task: str, recs: list[dict[str, Any]], ref: str
+) -> list[str]:
+    """The added-latency ablation with what the executor did: executed and starved ticks,
+    actions dropped as late, and the wall-clock round trips of the streaming client."""
+    pre = run["plan"]["preset"]
+    rows = []
+    for lat in pre["latencies_ms"]:
+        rs = [r for r in recs if r["added_latency_ms"] == lat]
+        if not rs:
+            continue
+        ticks = [(r.get("executed") or 0) + (r.get("starved_ticks") or 0) for r in rs]
+        total = max(1, sum(ticks))
+        rtt = sorted(float(r["rtt_wall_p50_ms"]) for r in rs if r.get("rtt_wall_p50_ms"))
+        rtt95 = sorted(float(r["rtt_wall_p95_ms"]) for r in rs if r.get("rtt_wall_p95_ms"))
+        k = sum(bool(r["success"]) for r in rs)
+        dropped = sum((r.get("dropped_due") or 0) + (r.get("dropped_late") or 0) for r in rs)
+        rows.append(
+            [
+                f"+{lat} ms",
+                len(rs),
+                f"{100 * k / len(rs):.1f}",
+                f"{100 * sum(r.get('executed') or 0 for r in rs) / total:.1f}",
+                f"{100 * sum(r.get('starved_ticks') or 0 for r in rs) / total:.1f}",
+                f"{dropped / len(rs):.1f}",
+                f"{rtt[len(rtt) // 2]:.1f}" if rtt else "not recorded",
+                f"{rtt95[len(rtt95) // 2]:.1f}" if rtt95 else "not recorded",
+            ]
+        )
+    if not rows:
+        return []
+    horizon, h = _bundle_horizon(run, task, ref), int(pre["main_h"])
+    dt = 1.0 / 30.0
+    explain = ""
+    if horizon:
+        from client.executor import bridge_horizon, min_horizon
+
+        parts = [
+            f"+{lat} ms needs H >= {min_horizon(h, lat / 1000, dt)} to run at all and H >= "
+            f"{bridge_horizon(h, lat / 1000, dt)} for the arm never to hold"
+            for lat in pre["latencies_ms"]
+            if lat
+        ]
+        explain = (
+            f" The model predicts H = {horizon} actions per chunk and executes h = {h}: "
+            + "; ".join(parts)
+            + ". Below the second bound the chunk runs out before the next reply is visible and "
+            "the executor holds the arm (starved ticks); below the first, every reply arrives "
+            "with its fresh actions already past (dropped as late). So the added-latency rows "
+            "measure first how long the arm stands still, and only then whether the policy "
+            "copes with acting on older observations."
+        )
+    return [
+        f"**{task}: serving latency in detail.** Added latency is applied in simulated time "
+        "(the simulation still waits for each real reply); the wall-clock round trip of each "
+        "request is the streaming client's own measurement on this machine (median over "
+        "rollouts of each rollout's median and 95th percentile), and is the same in every row "
+        "because the added latency is simulated." + explain,
+        "",
+        _md_table(
+            [
+                "added",
+                "rollouts",
+                "success %",
+                "ticks executed %",
+                "ticks starved %",
+                "actions dropped / rollout",
+                "wall RTT p50 ms",
+                "wall RTT p95 ms",
+            ],
+            rows,
+        ),
+        "",
+    ]
+
+
+def _bundle_horizon(run: dict[str, Any], task: str, ref: str) -> int | None:
+    for manifest in sorted((run["out"] / "bundles" / task).glob(f"{ref}-d100-s*/manifest.json")):
+        try:
+            return int(json.loads(manifest.read_text())["horizon"])
+        except (KeyError, ValueError, OSError):
+            continue
+    return None
+
+
 # -- the report ----------------------------------------------------------------------------------
 DIFFERENCES = """\
-- **Tasks.** The paper's three real tasks (flipping, scooping, zipping) become two simulated
-  ones patterned on the first two (docs/sim.md): `spatula` (slide under a pancake on a pan floor
-  of hidden height ~ flipping) and `spoon` (push to the bottom of a bowl of hidden depth and
-  scoop ~ scooping). There is no zipping analogue, so the paper's third column has no simulated
-  counterpart. The hidden height is invisible to the fixed camera by construction (tested in
-  tests/test_sim.py), which is the paper's premise made exact.
+- **Tasks.** The paper's three real tasks (flipping, scooping, zipping) become three simulated
+  ones patterned on them (docs/sim.md): `spatula` (slide under a pancake on a pan floor of
+  hidden height, lift and turn it ~ flipping), `spoon` (scoop grains from a bowl of hidden
+  depth ~ scooping) and `zipper` (lower a tooth onto a rail of hidden height and drag the slider
+  along it ~ zipping), on a simulated FR3 with the Franka Hand. The hidden height is invisible
+  to the fixed camera at its real resolution by construction (tested), which is the paper's
+  premise made exact.
 - **Audio.** Contact audio is synthesised from the simulator's contact forces and slip speeds
-  (impacts, friction noise, piezo strain, motor hum, sensor noise, 4 channels, 32 kHz uint16 from
-  a biased ADC), not recorded by piezo microphones; it is cleaner than real recordings.
-- **Pretrained encoders.** No machine here can download the public AVID and R3M checkpoints, so
-  unless `--encoders` names a converted file (paper preset only), every encoder starts from
-  random weights: `avid` ("Ours") and `frozen_audio` are then not trained, the vision encoder is
-  not R3M, and the paper's central comparison (AVID-pretrained vs scratch vs BYOL-A) cannot be
-  made. What can be tested is the first half of the claim: audio vs vision-only where contact is
-  hidden from the camera. The reference variant of the ablations is then `scratch`.
-- **Model size and recipe (compact / smoke).** The CPU presets train `ModelConfig.tiny()` (same
-  topology, narrow layers, 64-pixel crops, about 0.3 M parameters) for a few epochs, not the
-  20 M-parameter network for up to 100 epochs; BYOL-A pre-training runs a few epochs of the tiny
-  encoder instead of 100 epochs at batch 1024. The `paper` preset restores both (GPU machine).
-- **Camera.** Rendered at the preset's size (96 x 128 in compact) instead of 480 x 640, which
-  the tiny model's 72/64-pixel preprocessing would discard anyway.
+  (impacts, friction noise, piezo strain, motor hum, room noise, knocks, sensor noise,
+  4 channels, 32 kHz uint16 from a biased ADC), not recorded by piezo microphones; it is
+  cleaner than real recordings.
+- **Pretrained encoders.** No machine here can download the public AVID (AudioSet) and R3M
+  checkpoints. "Ours" is therefore **in-domain AVID**: the same cross-modal instance
+  discrimination objective (`ht pretrain avid`), trained on the task's own demonstrations
+  without their labels, then fine-tuned in the policy (`avid_id`), frozen (`frozen_id`) or
+  with MLP fusion (`mlp_id`). The AudioSet rows need `--encoders` with the converted
+  checkpoint and the paper network (paper preset). The vision encoder is never R3M here; every
+  variant shares that handicap.
+- **Model size and recipe (CPU presets).** `ModelConfig.tiny()` (same topology, narrow layers,
+  64-pixel crops, about 0.3 M parameters) for a few epochs on every 10th control step, not the
+  20 M-parameter network for up to 100 epochs; BYOL-A and AVID pre-training run a few epochs of
+  the tiny encoders. The `paper` preset restores them (GPU machine).
+- **Camera.** Rendered at the preset's size (96 x 128 on CPU) instead of 480 x 640, which the
+  tiny model's 72/64-pixel preprocessing would discard anyway.
 - **Evaluation.** Rollouts run in simulated time (the simulation waits for each reply from the
   real server, so results do not depend on this machine's speed); the serving-latency ablation
   adds latency in simulated time. The paper's numbers are from trials on a real robot."""
@@ -382,7 +693,8 @@ def _run_differences(plan: dict[str, Any]) -> list[str]:
     if pre["duration_s"]:
         out.append(
             f"- **Short rollouts.** Episodes were cut at {pre['duration_s']} s (the tasks allow "
-            "14 s), too short for any policy to finish the task: success is 0 by construction."
+            "up to 18 s), too short for any policy to finish the task: success is 0 by "
+            "construction."
         )
     out.append("")
     return out
@@ -430,8 +742,12 @@ def write_report(
     variants = _variants(plan)
     main = _main_records(run)
     main_cells = {k: cell(rs) for k, rs in _group(main, ("task", "setting", "variant")).items()}
+    reps = int(pre.get("bootstrap_reps", 10_000))
+    hcells = {
+        k: cell_stats(rs, reps) for k, rs in _group(main, ("task", "setting", "variant")).items()
+    }
     summary: dict[str, Any] = {"preset": pre["name"], "main": [], "ablations": {}}
-    for (task, st, v), c in sorted(main_cells.items()):
+    for (task, st, v), c in sorted(hcells.items()):
         summary["main"].append({"task": task, "setting": st, "variant": v, **_jsonable(c)})
 
     lines: list[str] = []
@@ -477,9 +793,11 @@ def write_report(
     lines.append("## Success and reward per task, setting and variant")
     lines.append("")
     lines.append(
-        "Success % over all rollouts of the cell with its 95 % Wilson interval; 'seeds' is the "
-        "mean ± standard deviation of the per-seed success rates (the spread over training "
-        "runs); reward is the task's reward in [0, 1] (docs/sim.md), mean ± std over seeds."
+        "Success % is the mean of the per-seed success rates with its **hierarchical 95 % "
+        "interval** (a bootstrap that resamples the training seeds, then the rollouts within "
+        "each: the training run, not the rollout, is where most of the variance lives); "
+        "'per seed' lists each training seed's successes / rollouts; reward is the task's "
+        "reward in [0, 1] (docs/sim.md), the mean of the per-seed means."
     )
     lines.append("")
     if run["brackets"]:
@@ -487,7 +805,8 @@ def write_report(
             "The rows *oracle (scripted)* and *blind (scripted)* are the brackets "
             "(`client.sim.brackets`, docs/sim.md), on the same rollout seeds: the expert's motion "
             "stopped on the decoded audio alone, and the expert's motion for a mid-range guess of "
-            "the hidden height, both through the task's safety layer."
+            "the hidden height, both through the task's safety layer. They have no training "
+            "seed, so their interval is Wilson's over rollouts."
         )
         lines.append("")
     bracket_cells = {
@@ -501,20 +820,20 @@ def write_report(
     for task in tasks:
         for st in settings:
             for v in variants:
-                c = main_cells.get((task, st, v))
+                c = hcells.get((task, st, v))
                 if c is None:
                     rows.append([task, st, v, 0, "-", "-", "-"])
                     continue
-                rew = f"{c['reward_seed_mean']:.3f} ± {c['reward_seed_std']:.3f}"
                 rows.append(
-                    [task, st, v, c["n"], _fmt_cell(c), _fmt_seed(c), rew]
+                    [task, st, v, c["n"], _fmt_h(c), _fmt_per_seed(c), f"{c['reward']:.3f}"]
                 )  # fmt: skip
             for b in ("oracle", "blind"):
                 c = bracket_cells.get((task, st, b))
                 if c is not None:
                     rew = f"{c['reward_mean']:.3f}"
                     rows.append([task, st, f"*{b} (scripted)*", c["n"], _fmt_cell(c), "-", rew])
-    header = ["task", "visuals", "variant", "rollouts", "success % [95 % CI]", "seeds", "reward"]
+    header = ["task", "visuals", "variant", "rollouts", "success % [hierarchical 95 %]",
+              "per seed", "reward"]  # fmt: skip
     lines.append(_md_table(header, rows))
     lines.append("")
     if main_cells:
@@ -522,25 +841,32 @@ def write_report(
         _plot_main(main_cells, tasks, settings, variants, assets / "reward.png", "reward")
         lines += [f"![success]({rel}/success.png)", "", f"![reward]({rel}/reward.png)", ""]
 
+    lines += _pretraining_section(run, assets, summary)
+
     lines.append("## The paper's Table I beside it")
     lines.append("")
     lines.append(
         "Success % (the paper's real-robot trials) next to this run's success % in the *test* "
-        "visual setting, per matching task. The paper's rewards use its own per-task scales; "
-        "ours are in [0, 1] and are not comparable in magnitude."
+        "visual setting, per matching task, with the hierarchical 95 % interval. The paper's "
+        "rewards use its own per-task scales; ours are in [0, 1] and are not comparable in "
+        "magnitude. The paper's Frozen and MLP ablations are not in its Table I."
     )
     lines.append("")
     sim_cols = [t for t in tasks if t in SIM_TO_PAPER]
-    header = ["variant", *[f"paper {t}" for t in PAPER_TASKS]]
+    header = ["row", *[f"paper {t}" for t in PAPER_TASKS]]
     header += [f"sim {t} ({SIM_TO_PAPER[t]}-like), test" for t in sim_cols]
     rows = []
-    for v in ("avid", "byola", "scratch", "vision_only", "mlp_fusion", "frozen_audio"):
-        paper = PAPER_TABLE_I.get(v)
-        row = [paper["label"] if paper else v]
+    for v, label, paper_row in TABLE_ROWS:
+        audioset = v in ("avid", "frozen_audio", "mlp_fusion")
+        if audioset and not plan.get("avid_weights") and v not in variants:
+            rows.append([label, *(["-"] * 3), *(["no AudioSet weights"] * len(sim_cols))])
+            continue
+        paper = PAPER_TABLE_I.get(paper_row) if paper_row else None
+        row = [label]
         row += [f"{x:.1f}" for x in paper["success"]] if paper else ["-"] * 3
         for t in sim_cols:
-            c = main_cells.get((t, "test", v))
-            row.append(_fmt_cell(c) if c else "not run")
+            c = hcells.get((t, "test", v))
+            row.append(_fmt_h(c) if c else "not run")
         rows.append(row)
     lines.append(_md_table(header, rows))
     lines.append("")
@@ -550,25 +876,9 @@ def write_report(
     )
     lines.append("")
 
-    lines.append("## Does the simulated task test the claim?")
-    lines.append("")
-    lines.append(
-        "Each audio variant's success minus vision-only's on the same rollout seeds, with "
-        "Newcombe's 95 % interval for a difference of proportions."
-    )
-    lines.append("")
-    checks = claim_check(main, variants)
-    summary["claim"] = checks
-    for chk in checks:
-        diffs = "; ".join(
-            f"{r['variant']} {100 * r['diff']:+.1f} [{100 * r['ci95'][0]:+.1f}, "
-            f"{100 * r['ci95'][1]:+.1f}]"
-            for r in chk["rows"]
-        )
-        lines.append(f"- **{chk['task']}, {chk['setting']} visuals**: {diffs}. {chk['verdict']}.")
-    if not checks:
-        lines.append("- no vision-only rollouts recorded: the check could not be made.")
-    lines.append("")
+    ref = plan["reference_variant"]
+    lines += _contrast_sections(run, main, variants, ref, summary)
+    lines += _control_section(run, main, ref, bracket_cells, hcells, summary)
 
     lines.append("## Ablations")
     lines.append("")
@@ -596,7 +906,6 @@ def write_report(
         table_rows = []
         panels: list[tuple[str, list[tuple[str, Cell]]]] = []
         main_rs = [r for r in trs if r["variant"] == ref and all(r[k] == base[k] for k in base)]
-        main_cell = cell(main_rs) if main_rs else None
         for title, key, values, fmt in dims:
             plot_rows = []
             for val in values:
@@ -608,7 +917,7 @@ def write_report(
                 c = cell(rs)
                 table_rows.append(
                     [title, fmt(val), c["n"], _fmt_cell(c), f"{c['reward_mean']:.3f}",
-                     _fmt_vs_main(c, main_cell, val == base[key])]
+                     _fmt_vs_main(rs, main_rs, val == base[key])]
                 )  # fmt: skip
                 plot_rows.append((fmt(val), c))
                 summary["ablations"].setdefault(task, []).append(
@@ -617,17 +926,16 @@ def write_report(
             if plot_rows:
                 panels.append((f"{task}: {title}", plot_rows))
         plot_rows = []
-        for v, label in ((ref, "transformer"), ("mlp_fusion", "MLP")):
+        mlp = {"avid": "mlp_fusion", "avid_id": "mlp_id"}.get(ref, "mlp_fusion")
+        for v, label in ((ref, "transformer"), (mlp, "MLP")):
             rs = [r for r in trs if r["variant"] == v and all(r[k] == base[k] for k in base)]
-            if v == "mlp_fusion" and ref != "avid":
-                label = "MLP (scratch audio)"
             if not rs:
                 table_rows.append(["fusion", label, 0, "-", "-", "-"])
                 continue
             c = cell(rs)
             table_rows.append(
                 ["fusion", label, c["n"], _fmt_cell(c), f"{c['reward_mean']:.3f}",
-                 _fmt_vs_main(c, main_cell, v == ref)]
+                 _fmt_vs_main(rs, main_rs, v == ref)]
             )  # fmt: skip
             plot_rows.append((label, c))
             summary["ablations"].setdefault(task, []).append(
@@ -648,8 +956,10 @@ def write_report(
         lines.append("")
         resolved = [f"{r[0]} {r[1]}" for r in table_rows if r[5].endswith("*")]
         lines.append(
-            "'vs main' is the row's success minus the main setting's, in points, with "
-            "Newcombe's 95 % interval; * marks an interval that excludes zero. "
+            "'vs main' is the row's success minus the main setting's on the same training and "
+            "rollout seeds, in points, with the paired bootstrap's 95 % interval (seeds, then "
+            "rollouts); * marks an interval that excludes zero (uncorrected: the ablations are "
+            "descriptive). "
             + (
                 f"Resolved at this number of rollouts: {', '.join(resolved)}."
                 if resolved
@@ -657,12 +967,18 @@ def write_report(
             )
             + (
                 " With one training seed the interval covers the rollouts' noise only, not the "
-                "spread between training runs (the main table's 'seeds' column shows that spread)."
+                "spread between training runs (the main table's 'per seed' column shows it)."
                 if len(pre["ablation_seeds"]) == 1
                 else ""
             )
         )
         lines.append("")
+        lat_rs = [
+            r
+            for r in trs
+            if r["variant"] == ref and r["data_pct"] == 100 and r["h"] == pre["main_h"]
+        ]
+        lines += _latency_section(run, task, lat_rs, ref)
     if grid:
         _plot_ablations(grid, assets / "ablations.png")
         lines += [f"![ablations]({rel}/ablations.png)", ""]
@@ -789,7 +1105,8 @@ def _estimate_section(out: Path) -> list[str]:
 
 CSV_FIELDS = (
     "task", "variant", "seed", "data_pct", "setting", "h", "added_latency_ms", "rollout_seed",
-    "success", "reward", "steps", "sim_time_s", "wall_s", "latency_p50_s", "executed",
+    "audio", "audio_donor", "success", "reward", "steps", "sim_time_s", "wall_s",
+    "latency_p50_s", "rtt_wall_p50_ms", "rtt_wall_p95_ms", "executed",
     "dropped_due", "dropped_late", "starved_ticks", "stale_replies", "peak_force_n",
     "safety_interventions", "preset",
 )  # fmt: skip
