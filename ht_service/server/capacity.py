@@ -39,6 +39,7 @@ well as it can). ``HT_ADMISSION=0`` admits everything (and still reports).
 
 from __future__ import annotations
 
+import functools
 import threading
 import time
 import weakref
@@ -46,6 +47,10 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
+
+from ht_service.imaging import ImageLimits, decode_limited, encode_jpeg
+from ht_service.runtime import frame_indices
+from ht_service.server.batching import rows_per_call
 
 __all__ = ["UTILISATION", "Capacity", "Demand", "JobCosts", "encoded_fraction", "measure_costs"]
 
@@ -134,8 +139,23 @@ def encoded_fraction(
     """The share of a steady camera stream's frames that chunks every ``h`` control steps select
     (training's rule, :func:`ht_service.runtime.frame_indices`): the frames frame skipping
     (``HT_FRAME_SKIP``) encodes. The largest share over four chunk phases within a frame."""
-    from ht_service.runtime import frame_indices
+    return _encoded_fraction(
+        tuple(int(o) for o in frame_offsets),
+        float(frame_rate_hz),
+        float(camera_rate_hz),
+        float(control_rate_hz),
+        max(1, int(h)),
+    )
 
+
+@functools.lru_cache(maxsize=256)  # a server sees few (camera rate, h) pairs, one per hello
+def _encoded_fraction(
+    frame_offsets: tuple[int, ...],
+    frame_rate_hz: float,
+    camera_rate_hz: float,
+    control_rate_hz: float,
+    h: int,
+) -> float:
     cam = float(camera_rate_hz)
     period = max(1, int(h)) / float(control_rate_hz)
     span = max(abs(int(o)) for o in frame_offsets) / float(frame_rate_hz)
@@ -178,9 +198,6 @@ def measure_costs(policy: Any, reps: int = 9, max_rows: int = 1) -> JobCosts:
     """Time each job kind on ``policy`` (a warmed-up ``BundlePolicy``); with ``max_rows`` > 1
     (``HT_BATCH_MAX`` with batching on) also calls of 2, 4, ... ``max_rows`` rows, each graph
     at most the rows a call of it may hold (:func:`ht_service.server.batching.rows_per_call`)."""
-    from ht_service.imaging import ImageLimits, decode_limited, encode_jpeg
-    from ht_service.server.batching import rows_per_call
-
     h, w = _REFERENCE_FRAME
     # gradients with some texture: a JPEG of a camera frame's size (~20 KB), not a flat one
     yy, xx = np.mgrid[0:h, 0:w]
