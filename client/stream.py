@@ -39,19 +39,30 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
+from client import contract
+from client.contract import (
+    AFFINITY_HEADER,
+    AUDIO_DTYPES,
+    FATAL_CLOSE_CODES,
+    MAX_AUDIO_RATE_HZ,
+    MAX_CAMERA_RATE_HZ,
+    MAX_CHANNELS,
+    MAX_MESSAGE_BYTES,
+    MAX_MIC_LATENCY_S,
+    MIN_AUDIO_RATE_HZ,
+    MIN_CHANNELS,
+    PROTOCOL_VERSION,
+    REPLICA_HEADER,
+)
 from client.executor import ActionChunk
 from client.interfaces import AudioBlock, CameraFrame, SensorPacket
 
 log = logging.getLogger(__name__)
 
-PROTOCOL_VERSION = 1
-FATAL_CLOSE_CODES = frozenset({1003, 1009, 4400, 4401, 4409, 4422})
-AUDIO_DTYPES = ("int16", "uint16", "int32", "float32")
 DEFAULT_BUNDLE_FRAME_RATE_HZ = 30.0  # the paper's camera rate, which frame offsets count in
 SERVER_FRAME_MARGIN = 8  # frames the server keeps beyond the oldest offset (protocol.md 5.2)
-AFFINITY_HEADER = "X-HT-Robot"  # what a load balancer hashes on (ht_service.scale.haproxy)
-REPLICA_HEADER = "X-HT-Replica"  # which server process answered the upgrade
 _HEADER_SAFE = re.compile(r"^[\x21-\x7e]{1,128}$")
 
 
@@ -118,17 +129,6 @@ def _refused_upgrade(exc: BaseException) -> int | None:
     return int(status) if status in (400, 401, 403, 404) else None
 
 
-def _float_or_none(value: Any) -> float | None:
-    return None if value is None else float(value)
-
-
-def _floats(value: Any) -> tuple[float, ...] | None:
-    """A chunk's `frame_times` (a list of capture times) as floats, or None."""
-    if value is None:
-        return None
-    return tuple(float(v) for v in value)
-
-
 def affinity_key(robot_id: str | None) -> str:
     """The `X-HT-Robot` value: the robot id when it is a plain header token (printable ASCII, no
     spaces, at most 128 characters), else a digest of it; without an id, a random one (fixed
@@ -166,21 +166,30 @@ class StreamClient:
         connect_timeout_s: float = 5.0,
         history_margin_s: float = 0.5,
         keepalive_s: float = 1.0,
-        max_message_bytes: int = 4 * 1024 * 1024,
+        max_message_bytes: int = MAX_MESSAGE_BYTES,
         mic_latency_s: float = 0.0,
     ) -> None:
         if not url.startswith(("ws://", "wss://")):
             raise ValueError(f"url must start with ws:// or wss://, got {url!r}")
         if audio_dtype not in AUDIO_DTYPES:
             raise ValueError(f"audio_dtype must be one of {AUDIO_DTYPES}, got {audio_dtype!r}")
-        if not 1 <= int(audio_channels) <= 16:
-            raise ValueError(f"audio_channels must be 1..16, got {audio_channels}")
-        if not 8000 <= int(audio_rate_hz) <= 192000:
-            raise ValueError(f"audio_rate_hz must be 8000..192000, got {audio_rate_hz}")
-        if not 0 < float(camera_rate_hz) <= 240:
-            raise ValueError(f"camera_rate_hz must be in (0, 240], got {camera_rate_hz}")
-        if not 0.0 <= float(mic_latency_s) <= 1.0:
-            raise ValueError(f"mic_latency_s must be in 0..1 s, got {mic_latency_s}")
+        if not MIN_CHANNELS <= int(audio_channels) <= MAX_CHANNELS:
+            raise ValueError(
+                f"audio_channels must be {MIN_CHANNELS}..{MAX_CHANNELS}, got {audio_channels}"
+            )
+        if not MIN_AUDIO_RATE_HZ <= int(audio_rate_hz) <= MAX_AUDIO_RATE_HZ:
+            raise ValueError(
+                f"audio_rate_hz must be {MIN_AUDIO_RATE_HZ}..{MAX_AUDIO_RATE_HZ}, "
+                f"got {audio_rate_hz}"
+            )
+        if not 0 < float(camera_rate_hz) <= MAX_CAMERA_RATE_HZ:
+            raise ValueError(
+                f"camera_rate_hz must be in (0, {MAX_CAMERA_RATE_HZ}], got {camera_rate_hz}"
+            )
+        if not 0.0 <= float(mic_latency_s) <= MAX_MIC_LATENCY_S:
+            raise ValueError(
+                f"mic_latency_s must be in 0..{MAX_MIC_LATENCY_S} s, got {mic_latency_s}"
+            )
         if channel_mask is not None and len(channel_mask) != int(audio_channels):
             raise ValueError(
                 f"channel_mask must have {audio_channels} entries, got {len(channel_mask)}"
@@ -517,6 +526,11 @@ class StreamClient:
                 welcome = wire.unpack(raw, max_bytes=self.max_message_bytes)
                 if not isinstance(welcome, dict) or welcome.get("type") != "welcome":
                     raise StreamFatalError(f"expected welcome, got {welcome!r:.200}")
+                try:
+                    contract.Welcome.model_validate(welcome)
+                except ValidationError as exc:
+                    p = contract.problem(exc, contract.Welcome)
+                    raise StreamFatalError(f"bad welcome: {p.field}: {p.message}") from None
                 self._apply_welcome(welcome)
                 await self._resend(ws)
                 sender = asyncio.ensure_future(self._sender(ws))
@@ -699,30 +713,37 @@ class StreamClient:
                 self.stats.stale_replies += 1
                 return
             latest.answered = True
-            rtt = None if latest.sent_wall_s is None else now - latest.sent_wall_s
-            timings = dict(msg.get("timings") or {})
-            if rtt is not None:
-                self.stats.rtt_s.append(rtt)
-                timings["rtt_ms"] = rtt * 1e3
-            self.stats.last_timings = timings
             try:
-                chunk = ActionChunk(
-                    request_id=latest.request_id,
-                    observation_time_s=float(msg["observation_time"]),
-                    actions=np.asarray(msg["actions"], dtype=np.float64),
-                    control_dt_s=_float_or_none(msg.get("control_dt_s")),
-                    timings=timings,
-                    frame_times_s=_floats(msg.get("frame_times")),
-                    audio_end_time_s=_float_or_none(msg.get("audio_end_time")),
-                    audio_gap_fraction=_float_or_none(msg.get("audio_gap_fraction")),
-                )
-            except (KeyError, TypeError, ValueError) as exc:
+                m = contract.Chunk.model_validate(msg)
+            except ValidationError as exc:
                 # A malformed reply is the server's bug: fail the request, keep the session.
-                log.error("stream: malformed chunk for request %r: %s", latest.request_id, exc)
+                p = contract.problem(exc, contract.Chunk)
+                log.error(
+                    "stream: malformed chunk for request %r: %s: %s",
+                    latest.request_id,
+                    p.field,
+                    p.message,
+                )
                 self.stats.errors["bad_chunk"] += 1
                 self._failed.append(latest.request_id)
                 self._reply_event.set()
                 return
+            rtt = None if latest.sent_wall_s is None else now - latest.sent_wall_s
+            timings = dict(m.timings)
+            if rtt is not None:
+                self.stats.rtt_s.append(rtt)
+                timings["rtt_ms"] = rtt * 1e3
+            self.stats.last_timings = timings
+            chunk = ActionChunk(
+                request_id=latest.request_id,
+                observation_time_s=m.observation_time,
+                actions=np.asarray(m.actions, dtype=np.float64),
+                control_dt_s=m.control_dt_s,
+                timings=timings,
+                frame_times_s=None if m.frame_times is None else tuple(m.frame_times),
+                audio_end_time_s=m.audio_end_time,
+                audio_gap_fraction=m.audio_gap_fraction,
+            )
             self.stats.chunks += 1
             self._replies.append(chunk)
             self._reply_event.set()

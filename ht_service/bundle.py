@@ -11,10 +11,20 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from pydantic import ValidationError
+
+from client.contract import (
+    ACTION_DIMS,
+    BUNDLE_FORMAT,
+    MANIFEST_SCHEMA_VERSION,
+    PRECISIONS,
+    BundleManifest,
+    problem,
+)
 
 __all__ = [
     "ACTION_DIMS",
@@ -34,44 +44,9 @@ __all__ = [
     "verify_bundle",
 ]
 
-SCHEMA_VERSION = 1
-BUNDLE_FORMAT = "hearing-touch-bundle"
+SCHEMA_VERSION = MANIFEST_SCHEMA_VERSION
 MANIFEST_NAME = "manifest.json"
-ACTION_DIMS = ("dx", "dy", "dz", "droll", "dpitch", "dyaw")
-# A manifest's optional ``precision.mode``; a manifest without ``precision`` is float32.
-PRECISIONS = ("float32", "int8", "fp16")
 DEFAULT_BUNDLE_DIR = Path(__file__).resolve().parent / "data" / "default_bundle"
-
-# Graph roles -> (input names, output names). Shapes are checked against the manifest's numbers.
-GRAPH_IO = {
-    "vision": (("images",), ("frame_emb",)),
-    "audio": (("spec",), ("audio_emb",)),
-    "fusion": (("frame_emb", "audio_emb"), ("actions_norm",)),
-    "fusion_vision_only": (("frame_emb",), ("actions_norm",)),
-}
-
-_REQUIRED_KEYS = (
-    "schema_version",
-    "format",
-    "variant",
-    "model_config",
-    "frontend",
-    "image",
-    "frame_offsets",
-    "horizon",
-    "default_h",
-    "control_rate_hz",
-    "camera_rate_hz",
-    "vision_dim",
-    "audio_dim",
-    "action_dims",
-    "action_normalization",
-    "audio_normalization",
-    "training",
-    "export",
-    "files",
-    "graphs",
-)
 
 
 class BundleError(ValueError):
@@ -100,19 +75,6 @@ def _is_int(x: Any) -> bool:
     return isinstance(x, int) and not isinstance(x, bool)
 
 
-def _is_num(x: Any) -> bool:
-    return (isinstance(x, (int, float)) and not isinstance(x, bool)) and math.isfinite(x)
-
-
-def _check_vector(name: str, v: Any, n: int | None, positive: bool = False) -> None:
-    if not isinstance(v, list) or not all(_is_num(x) for x in v):
-        _fail(f"manifest {name} must be a list of finite numbers")
-    if n is not None and len(v) != n:
-        _fail(f"manifest {name} must have {n} values, has {len(v)}")
-    if positive and not all(x > 0 for x in v):
-        _fail(f"manifest {name} must be positive")
-
-
 def graph_spec(manifest: dict[str, Any], role: str) -> dict[str, Any] | None:
     """The manifest's entry for graph ``role`` (vision / audio / fusion), or None if absent."""
     return manifest.get("graphs", {}).get(role)
@@ -126,100 +88,25 @@ def bundle_precision(manifest: dict[str, Any]) -> str:
 
 
 def validate_manifest(manifest: Any) -> dict[str, Any]:
-    """Check the manifest's schema and internal consistency; returns it unchanged.
+    """Check the manifest's schema and internal consistency with the contract's
+    :class:`~client.contract.BundleManifest`; returns it unchanged (a dict).
 
     Raises :class:`BundleError` naming the first problem found.
     """
     if not isinstance(manifest, dict):
         _fail(f"manifest must be a JSON object, got {type(manifest).__name__}")
-    missing = [k for k in _REQUIRED_KEYS if k not in manifest]
+    missing = [
+        f.alias or name
+        for name, f in BundleManifest.model_fields.items()
+        if f.is_required() and (f.alias or name) not in manifest
+    ]
     if missing:
         _fail(f"manifest is missing keys {missing}")
-    if manifest["format"] != BUNDLE_FORMAT:
-        _fail(f"manifest format is {manifest['format']!r}, expected {BUNDLE_FORMAT!r}")
-    if manifest["schema_version"] != SCHEMA_VERSION:
-        _fail(
-            f"manifest schema_version {manifest['schema_version']!r} is not supported "
-            f"(this server reads {SCHEMA_VERSION})"
-        )
-    for key in ("horizon", "default_h", "vision_dim"):
-        if not _is_int(manifest[key]) or manifest[key] < 1:
-            _fail(f"manifest {key} must be a positive int, got {manifest[key]!r}")
-    if manifest["default_h"] > manifest["horizon"]:
-        _fail(f"manifest default_h {manifest['default_h']} exceeds horizon {manifest['horizon']}")
-    for key in ("control_rate_hz", "camera_rate_hz"):
-        if not _is_num(manifest[key]) or manifest[key] <= 0:
-            _fail(f"manifest {key} must be a positive number, got {manifest[key]!r}")
-    offsets = manifest["frame_offsets"]
-    if not isinstance(offsets, list) or not offsets or not all(_is_int(o) for o in offsets):
-        _fail(f"manifest frame_offsets must be a non-empty list of ints, got {offsets!r}")
-    if sorted(offsets) != offsets or offsets[-1] > 0:
-        _fail(f"manifest frame_offsets must be ascending and <= 0, got {offsets!r}")
-    if list(manifest["action_dims"]) != list(ACTION_DIMS):
-        _fail(f"manifest action_dims must be {list(ACTION_DIMS)}, got {manifest['action_dims']!r}")
-    an = manifest["action_normalization"]
-    if not isinstance(an, dict):
-        _fail("manifest action_normalization must be an object with mean and std")
-    _check_vector("action_normalization.mean", an.get("mean"), 6)
-    _check_vector("action_normalization.std", an.get("std"), 6, positive=True)
-    for key in ("frontend", "image", "model_config", "training", "export"):
-        if not isinstance(manifest[key], dict):
-            _fail(f"manifest {key} must be an object")
-    image = manifest["image"]
-    if not _is_int(image.get("crop")) or not _is_int(image.get("resize_short")):
-        _fail("manifest image must give integer resize_short and crop")
-    uses_audio = manifest["variant"] != "vision_only"
-    audio_dim = manifest["audio_dim"]
-    if uses_audio and (not _is_int(audio_dim) or audio_dim < 1):
-        _fail(f"manifest audio_dim must be a positive int for variant {manifest['variant']!r}")
-    if not uses_audio and audio_dim is not None:
-        _fail("manifest audio_dim must be null for a vision_only bundle")
-    audio_norm = manifest["audio_normalization"]
-    if audio_norm is not None:
-        if not isinstance(audio_norm, dict):
-            _fail("manifest audio_normalization must be null or an object with mean and std")
-        _check_vector("audio_normalization.mean", audio_norm.get("mean"), None)
-        _check_vector("audio_normalization.std", audio_norm.get("std"), None, positive=True)
-    precision = manifest.get("precision")
-    if precision is not None and (
-        not isinstance(precision, dict) or precision.get("mode") not in PRECISIONS
-    ):
-        _fail(f"manifest precision must be an object whose mode is one of {list(PRECISIONS)}")
-    files = manifest["files"]
-    if not isinstance(files, dict) or not files:
-        _fail("manifest files must be a non-empty object name -> {sha256, bytes}")
-    for name, entry in files.items():
-        if not isinstance(name, str) or "/" in name or "\\" in name or name.startswith("."):
-            _fail(f"manifest file name {name!r} must be a plain file name in the bundle")
-        if not isinstance(entry, dict) or not isinstance(entry.get("sha256"), str):
-            _fail(f"manifest files[{name!r}] must hold a sha256")
-        if len(entry["sha256"]) != 64:
-            _fail(f"manifest files[{name!r}].sha256 is not a hex sha256")
-    graphs = manifest["graphs"]
-    if not isinstance(graphs, dict):
-        _fail("manifest graphs must be an object")
-    needed = ["vision", "fusion"] + (["audio"] if uses_audio else [])
-    for role in needed:
-        g = graphs.get(role)
-        if not isinstance(g, dict):
-            _fail(f"manifest graphs is missing {role!r} (variant {manifest['variant']!r})")
-        if g.get("file") not in files:
-            _fail(f"manifest graphs[{role!r}].file {g.get('file')!r} is not listed in files")
-        for side in ("inputs", "outputs"):
-            ios = g.get(side)
-            if not isinstance(ios, list) or not all(
-                isinstance(io, dict) and isinstance(io.get("name"), str) for io in ios
-            ):
-                _fail(f"manifest graphs[{role!r}].{side} must be a list of {{name, shape}}")
-        io_role = "fusion_vision_only" if role == "fusion" and not uses_audio else role
-        want_in, want_out = GRAPH_IO[io_role]
-        got_in = tuple(io["name"] for io in g["inputs"])
-        got_out = tuple(io["name"] for io in g["outputs"])
-        if got_in != want_in or got_out != want_out:
-            _fail(
-                f"manifest graphs[{role!r}] has inputs {got_in} / outputs {got_out}, "
-                f"expected {want_in} / {want_out}"
-            )
+    try:
+        BundleManifest.model_validate(manifest)
+    except ValidationError as exc:
+        p = problem(exc, BundleManifest)
+        _fail(f"manifest {p.field} {p.message}")
     return manifest
 
 

@@ -3,7 +3,7 @@
 No pickle anywhere: only plain msgpack types plus arrays of an allow-listed dtype, so decoding
 an untrusted message can never run code. Sizes are checked before parsing and msgpack's own
 container limits are set, so a small message cannot expand into a huge allocation.
-See docs/protocol.md §1.
+See docs/protocol.md §1; the limits and the dtype list are the contract's (client.contract).
 """
 
 from __future__ import annotations
@@ -16,26 +16,31 @@ from typing import Any
 import msgpack
 import numpy as np
 
-ND_KEY = "__nd__"
-MAX_NDIM = 8
-DEFAULT_MAX_BYTES = 4 * 1024 * 1024
-
-#: numpy dtype names allowed on the wire (always little-endian on the wire).
-ALLOWED_DTYPES: frozenset[str] = frozenset(
-    {
-        "bool",
-        "uint8",
-        "int8",
-        "uint16",
-        "int16",
-        "uint32",
-        "int32",
-        "int64",
-        "float16",
-        "float32",
-        "float64",
-    }
+from client.contract import (
+    JSON_MAX_DEPTH,
+    JSON_MAX_NUMBER_CHARS,
+    MAX_MESSAGE_BYTES,
+    MAX_NDIM,
+    WIRE_DTYPES,
 )
+
+__all__ = [
+    "ALLOWED_DTYPES",
+    "DEFAULT_MAX_BYTES",
+    "JSON_MAX_DEPTH",
+    "JSON_MAX_NUMBER_CHARS",
+    "MAX_NDIM",
+    "MessageTooLarge",
+    "WireError",
+    "loads_json",
+    "pack",
+    "unpack",
+]
+
+ND_KEY = "__nd__"
+#: the allowed dtypes, the most dimensions and the default size limit: the contract's
+ALLOWED_DTYPES = WIRE_DTYPES
+DEFAULT_MAX_BYTES = MAX_MESSAGE_BYTES
 
 
 class WireError(ValueError):
@@ -44,11 +49,6 @@ class WireError(ValueError):
 
 class MessageTooLarge(WireError):
     """The encoded message is larger than the allowed maximum."""
-
-
-#: JSON limits (docs/protocol.md §1): nesting depth and the characters of one number literal.
-JSON_MAX_DEPTH = 32
-JSON_MAX_NUMBER_CHARS = 64
 
 
 def _encode_default(obj: Any) -> Any:

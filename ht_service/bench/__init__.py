@@ -1,4 +1,4 @@
-"""Benchmarks: `python -m ht_service.bench frontend|serve|precision [--json]`.
+"""Benchmarks: `python -m ht_service.bench frontend|serve|precision|contract [--json]`.
 
 Each subcommand lives in its own module and is imported only when chosen, so the frontend
 benchmark never imports the service stack (and the reverse)."""
@@ -9,4 +9,5 @@ SUBCOMMANDS = {
     "frontend": "ht_service.bench.frontend",
     "serve": "ht_service.bench.serve",
     "precision": "ht_service.bench.precision",
+    "contract": "ht_service.bench.contract",
 }

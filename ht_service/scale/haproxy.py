@@ -37,9 +37,10 @@ import socket
 from dataclasses import dataclass
 from pathlib import Path
 
+from client.contract import AFFINITY_HEADER  # the header the streaming client names its robot in
+
 __all__ = ["AFFINITY_HEADER", "HAProxyOptions", "parse_replicas", "render_config", "server_status"]
 
-AFFINITY_HEADER = "X-HT-Robot"
 _NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 _HOST = re.compile(r"^[A-Za-z0-9.-]{1,253}$")
 _ENV = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,63}$")

@@ -13,19 +13,34 @@ from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Any
 
-from fastapi import Depends, FastAPI, Request, WebSocket
-from fastapi.responses import JSONResponse, Response
+from fastapi import APIRouter, Depends, FastAPI, Request, WebSocket
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import HTMLResponse, JSONResponse, Response
 
-from ht_service.bundle import DEFAULT_BUNDLE_DIR, BundleError, load_manifest, verify_bundle
+from client import contract
+from client.contract import PROTOCOL_VERSION, REPLICA_HEADER
+from ht_service.bundle import (
+    DEFAULT_BUNDLE_DIR,
+    BundleError,
+    bundle_id,
+    load_manifest,
+    verify_bundle,
+)
+from ht_service.policy.provenance import manifest_weights
+from ht_service.server import act, guard, jobs, stream
+from ht_service.server.deps import Authorized, State, require_token
 from ht_service.server.errors import (
     CLIENT_GONE,
+    ERROR_RESPONSES,
     ApiError,
     QuietDisconnectMiddleware,
     install_error_handlers,
 )
+from ht_service.server.jobs import JobManager
 from ht_service.server.metrics import Metrics
 from ht_service.server.pool import InferencePool
 from ht_service.server.settings import Settings, bind_is_loopback, detect_bind_host
+from ht_service.server.ui import install_ui
 
 log = logging.getLogger("ht_service.server")
 
@@ -228,9 +243,6 @@ class ServiceState:
         return cap
 
 
-REPLICA_HEADER = b"x-ht-replica"
-
-
 def replica_id() -> str:
     """This serving process, as `host:pid`: names the replica behind a load balancer."""
     return f"{socket.gethostname()}:{os.getpid()}"
@@ -243,6 +255,7 @@ class _ReplicaHeader:
     def __init__(self, app: Any) -> None:
         self.app = app
         self.value = replica_id().encode("latin-1", "replace")
+        self.name = REPLICA_HEADER.lower().encode("latin-1")
 
     async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
         if scope["type"] not in ("http", "websocket"):
@@ -251,7 +264,7 @@ class _ReplicaHeader:
 
         async def send_named(message: dict) -> None:
             if message["type"] in ("http.response.start", "websocket.accept"):
-                headers = [*message.get("headers", ()), (REPLICA_HEADER, self.value)]
+                headers = [*message.get("headers", ()), (self.name, self.value)]
                 message = {**message, "headers": headers}
             await send(message)
 
@@ -293,6 +306,134 @@ def _setup_logging() -> None:
     pkg.setLevel(logging.INFO)
 
 
+# -- the routers: health, model and the docs (act, stream and score have their own modules) ---
+
+health = APIRouter(tags=["health"])
+
+
+@health.get("/healthz", response_model=contract.Health)
+@health.head("/healthz", response_model=contract.Health, operation_id="healthz_head")
+async def healthz() -> dict[str, Any]:
+    """Liveness: never needs a token; answers while the event loop runs, even when busy."""
+    return {"status": "ok"}
+
+
+@health.get(
+    "/readyz",
+    response_model=contract.Readiness,
+    dependencies=Authorized,
+    responses={503: {"model": contract.Readiness, "description": "not ready (the reason)"}},
+)
+async def readyz(state: State) -> JSONResponse:
+    """Readiness, load and capacity."""
+    if state.ready:
+        return JSONResponse(
+            {
+                "ready": True,
+                "bundle_id": state.policy.bundle_id,
+                "default_bundle": state.default_bundle,
+                "sessions": state.sessions,
+                "max_sessions": state.settings.max_sessions,
+                "pending_connections": len(state.pending),
+                "capacity": state.capacity.snapshot(),
+            }
+        )
+    return JSONResponse({"ready": False, "reason": state.not_ready_reason}, status_code=503)
+
+
+@health.get(
+    "/metrics",
+    dependencies=Authorized,
+    response_class=Response,
+    responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}}},
+)
+async def metrics(state: State) -> Response:
+    """Prometheus text format."""
+    return Response(state.metrics.render(), media_type="text/plain; version=0.0.4")
+
+
+model = APIRouter(tags=["model"], dependencies=Authorized)
+
+_DEFAULT_BUNDLE_NOTE = (
+    "the committed default bundle: a tiny model trained briefly on synthetic episodes, for "
+    "checking the plumbing only; set HT_BUNDLE to serve your own"
+)
+
+
+@model.get("/v1/model", response_model=contract.ModelInfo, responses=ERROR_RESPONSES)
+async def model_info(state: State) -> dict[str, Any]:
+    """The bundle's manifest plus the serving facts: limits, compute, batching."""
+    if state.manifest is None:
+        raise ApiError(503, "not_ready", state.not_ready_reason)
+    settings = state.settings
+    out = dict(state.manifest)
+    # where each encoder's weights came from; derived for bundles that predate the field
+    out["weights"] = manifest_weights(out)
+    out["serving"] = contract.ServingInfo(
+        bundle_id=bundle_id(state.bundle_dir),
+        bundle_path=str(state.bundle_dir),
+        default_bundle=state.default_bundle,
+        default_bundle_note=_DEFAULT_BUNDLE_NOTE if state.default_bundle else None,
+        ready=state.ready,
+        replica=replica_id(),
+        protocol=PROTOCOL_VERSION,
+        audio_window_s=state.audio_window_s,
+        limits=contract.ServingLimits(
+            max_message_bytes=settings.max_message_bytes,
+            max_upload_bytes=settings.max_upload_bytes,
+            max_frame_pixels=settings.max_frame_pixels,
+            max_frame_side=settings.max_frame_side,
+            max_frame_aspect=settings.max_frame_aspect,
+            max_sessions=settings.max_sessions,
+            max_pending=settings.max_pending,
+            max_pending_per_peer=settings.max_pending_per_peer,
+            hello_timeout_s=settings.hello_timeout_s,
+            session_idle_s=settings.session_idle_s,
+            header_timeout_s=settings.header_timeout_s,
+            body_timeout_s=settings.body_timeout_s,
+            body_min_rate=settings.body_min_rate,
+        ),
+        compute=contract.ServingCompute(
+            infer_workers=state.infer_workers,
+            ort_threads=state.ort_threads,
+            keep_warm=settings.keep_warm,
+            device=settings.device,
+            batch=settings.batch,
+            batch_max=settings.batch_max,
+            batch_wait_ms=settings.batch_wait_ms,
+            frame_skip=settings.frame_skip,
+        ),
+    ).model_dump()
+    return out
+
+
+def _docs_auth(request: Request, state: State) -> None:
+    """The token as for every route, or the live page's login cookie (a browser cannot set
+    the header, and /docs fetches /openapi.json from the page)."""
+    from ht_service.server.ui import ui_auth_check
+
+    ui_auth_check(state, request)
+
+
+docs = APIRouter(dependencies=[Depends(_docs_auth)], include_in_schema=False)
+
+
+@docs.get("/openapi.json")
+async def openapi(request: Request) -> JSONResponse:
+    return JSONResponse(request.app.openapi())
+
+
+@docs.get("/docs")
+async def swagger() -> HTMLResponse:
+    return get_swagger_ui_html(openapi_url="/openapi.json", title="hearing-touch policy server")
+
+
+def _metrics_label(scope: dict[str, Any]) -> str:
+    """The route template a request matched (bounded label values), else ``other``."""
+    route = scope.get("route")
+    return getattr(route, "path", None) or "other"
+
+
 def create_app(
     settings: Settings | None = None, policy_factory: PolicyFactory | None = None
 ) -> FastAPI:
@@ -312,9 +453,6 @@ def create_app(
                 "for trying the service out only)",
                 state.bundle_dir,
             )
-        from ht_service.server import guard
-        from ht_service.server.jobs import JobManager
-
         installed, note = guard.install(settings.http_deadlines)
         log.log(logging.INFO if installed else logging.WARNING, "%s", note)
         state.jobs = JobManager(state)
@@ -330,8 +468,12 @@ def create_app(
 
     app = FastAPI(
         title="hearing-touch policy server",
-        version="1",
+        version=str(PROTOCOL_VERSION),
+        summary="Audio-visual behaviour cloning policy: single-shot and streaming inference, "
+        "offline scoring (docs/protocol.md). Binary bodies are msgpack, numpy arrays as "
+        "{'__nd__': [dtype, shape, bytes]}.",
         lifespan=lifespan,
+        # served by the docs router, behind the token like every route but /healthz
         docs_url=None,
         redoc_url=None,
         openapi_url=None,
@@ -348,10 +490,7 @@ def create_app(
             status = response.status_code
             return response
         finally:
-            path = request.url.path
-            endpoint = "/v1/score/{job}" if path.startswith("/v1/score/") else path
-            if endpoint not in _KNOWN_PATHS:
-                endpoint = "other"
+            endpoint = _metrics_label(request.scope)
             state.metrics.request_seconds.labels(endpoint=endpoint).observe(
                 time.perf_counter() - t0
             )
@@ -360,107 +499,7 @@ def create_app(
     app.add_middleware(_ReplicaHeader)
     # outermost of the app's middleware: writes to a connection the client has dropped
     app.add_middleware(QuietDisconnectMiddleware)
-    auth = Depends(state.http_auth)
-
-    @app.api_route("/healthz", methods=["GET", "HEAD"])
-    async def healthz() -> dict[str, Any]:
-        return {"status": "ok"}
-
-    @app.get("/readyz", dependencies=[auth])
-    async def readyz() -> JSONResponse:
-        if state.ready:
-            return JSONResponse(
-                {
-                    "ready": True,
-                    "bundle_id": state.policy.bundle_id,
-                    "default_bundle": state.default_bundle,
-                    "sessions": state.sessions,
-                    "max_sessions": settings.max_sessions,
-                    "pending_connections": len(state.pending),
-                    "capacity": state.capacity.snapshot(),
-                }
-            )
-        return JSONResponse({"ready": False, "reason": state.not_ready_reason}, status_code=503)
-
-    @app.get("/metrics", dependencies=[auth])
-    async def metrics() -> Response:
-        return Response(state.metrics.render(), media_type="text/plain; version=0.0.4")
-
-    @app.get("/v1/model", dependencies=[auth])
-    async def model() -> dict[str, Any]:
-        if state.manifest is None:
-            raise ApiError(503, "not_ready", state.not_ready_reason)
-        from ht_service.bundle import bundle_id
-        from ht_service.policy.provenance import manifest_weights
-        from ht_service.server.stream import PROTOCOL_VERSION
-
-        out = dict(state.manifest)
-        # where each encoder's weights came from; derived for bundles that predate the field
-        out["weights"] = manifest_weights(out)
-        out["serving"] = {
-            "bundle_id": bundle_id(state.bundle_dir),
-            "bundle_path": str(state.bundle_dir),
-            "default_bundle": state.default_bundle,
-            "default_bundle_note": (
-                "the committed default bundle: a tiny model trained briefly on synthetic "
-                "episodes, for checking the plumbing only; set HT_BUNDLE to serve your own"
-                if state.default_bundle
-                else None
-            ),
-            "ready": state.ready,
-            "replica": replica_id(),
-            "protocol": PROTOCOL_VERSION,
-            "audio_window_s": state.audio_window_s,
-            "limits": {
-                "max_message_bytes": settings.max_message_bytes,
-                "max_upload_bytes": settings.max_upload_bytes,
-                "max_frame_pixels": settings.max_frame_pixels,
-                "max_frame_side": settings.max_frame_side,
-                "max_frame_aspect": settings.max_frame_aspect,
-                "max_sessions": settings.max_sessions,
-                "max_pending": settings.max_pending,
-                "max_pending_per_peer": settings.max_pending_per_peer,
-                "hello_timeout_s": settings.hello_timeout_s,
-                "session_idle_s": settings.session_idle_s,
-                "header_timeout_s": settings.header_timeout_s,
-                "body_timeout_s": settings.body_timeout_s,
-                "body_min_rate": settings.body_min_rate,
-            },
-            "compute": {
-                "infer_workers": state.infer_workers,
-                "ort_threads": state.ort_threads,
-                "keep_warm": settings.keep_warm,
-                "device": settings.device,
-            },
-        }
-        return out
-
-    from ht_service.server.act import install_act
-    from ht_service.server.jobs import install_jobs
-
-    install_act(app, state, auth)
-    install_jobs(app, state, auth)
-    from ht_service.server.ui import install_ui
-
-    install_ui(app, state, auth)
-
-    @app.websocket("/v1/stream")
-    async def stream(ws: WebSocket) -> None:
-        from ht_service.server.stream import StreamHandler
-
-        await StreamHandler(ws, state).run()
-
+    for router in (health, model, act.router, jobs.router, stream.router, docs):
+        app.include_router(router)
+    install_ui(app, state, Depends(require_token))
     return app
-
-
-_KNOWN_PATHS = {
-    "/healthz",
-    "/readyz",
-    "/metrics",
-    "/v1/model",
-    "/v1/act",
-    "/v1/score",
-    "/v1/score/{job}",
-    "/ui",
-    "/ui/api/live",
-}

@@ -12,6 +12,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
+from client.contract import ErrorBody
 from ht_service.imaging import strip_reprs
 
 log = logging.getLogger("ht_service.server")
@@ -32,6 +33,14 @@ _STATUS_CODES = {
     422: "invalid_value",
     429: "busy",
     503: "not_ready",
+}
+
+
+#: the error answers every route may give, for the OpenAPI document (docs/protocol.md §3)
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    status: {"model": ErrorBody, "description": f"{code} (and the other {status} codes)"}
+    for status, code in _STATUS_CODES.items()
+    if status in (400, 401, 403, 404, 413, 415, 422, 429, 503)
 }
 
 

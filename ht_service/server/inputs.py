@@ -6,13 +6,14 @@ answers a 4xx JSON error and the WebSocket side a close code with a reason.
 
 from __future__ import annotations
 
-import math
 import warnings
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from PIL import Image
+from pydantic import BaseModel, ValidationError
 
+from client.contract import AUDIO_DTYPES, MAX_CHANNELS, problem, shown
 from ht_service.imaging import ImageLimits, ImageRefused, decode_limited, inspect_image
 
 # Pillow warns (once per call site) when a header declares more than Image.MAX_IMAGE_PIXELS; the
@@ -26,21 +27,15 @@ __all__ = [
     "audio_from_pcm",
     "check_audio_array",
     "check_channel_mask",
-    "check_dtype",
     "check_image",
-    "check_request_id",
     "decode_image",
     "frames_list",
     "image_limits",
-    "opt_float",
-    "req_float",
-    "req_int",
     "shown",
+    "validated",
 ]
 
-AUDIO_DTYPES = ("int16", "uint16", "int32", "float32")
-MAX_CHANNELS = 16
-MIN_RATE, MAX_RATE = 8000, 192000
+M = TypeVar("M", bound=BaseModel)
 
 
 class InputError(ValueError):
@@ -53,69 +48,19 @@ class InputError(ValueError):
         self.code = code
 
 
-def shown(v: Any, limit: int = 40) -> str:
-    """A client's value for an error message: its repr when it is a short scalar, else its
-    type (and length): never a long echo, never an object's repr."""
-    if v is None or isinstance(v, (bool, int, float)):
-        text = repr(v)
-        return text if len(text) <= limit else f"an int of {len(text)} digits"
-    if isinstance(v, (str, bytes)):
-        return repr(v) if len(v) <= limit else f"{v[:limit]!r}... ({len(v)} long)"
-    return f"a {type(v).__name__}"
-
-
-def req_int(d: dict[str, Any], key: str, lo: int, hi: int) -> int:
-    v = d.get(key)
-    if v is None:
-        raise InputError(key, "is required")
-    if not isinstance(v, int) or isinstance(v, bool):
-        raise InputError(key, f"must be an int, got {type(v).__name__}")
-    if not lo <= v <= hi:
-        raise InputError(key, f"must be in {lo}..{hi}, got {v}", 422, "invalid_value")
-    return v
-
-
-def req_float(d: dict[str, Any], key: str, lo: float = -math.inf, hi: float = math.inf) -> float:
-    v = d.get(key)
-    if v is None:
-        raise InputError(key, "is required")
-    return _as_float(key, v, lo, hi)
-
-
-def opt_float(d: dict[str, Any], key: str) -> float | None:
-    v = d.get(key)
-    return None if v is None else _as_float(key, v, -math.inf, math.inf)
-
-
-def _as_float(key: str, v: Any, lo: float, hi: float) -> float:
-    if not isinstance(v, (int, float)) or isinstance(v, bool):
-        raise InputError(key, f"must be a number, got {type(v).__name__}")
-    f = float(v)
-    if not math.isfinite(f):
-        raise InputError(key, f"must be finite, got {f}", 422, "invalid_value")
-    if not lo <= f <= hi:
-        raise InputError(key, f"must be in {lo}..{hi}, got {f}", 422, "invalid_value")
-    return f
-
-
-def check_request_id(v: Any, key: str = "request_id") -> int | str | None:
-    if v is None:
-        return None
-    if isinstance(v, bool) or not isinstance(v, (int, str)):
-        raise InputError(key, f"must be an int or a string, got {type(v).__name__}")
-    if isinstance(v, str) and len(v) > 128:
-        raise InputError(key, f"must be at most 128 characters, got {len(v)}")
-    if isinstance(v, int) and not -(2**63) <= v < 2**63:
-        raise InputError(key, "int out of the 64-bit range")
-    return v
-
-
-def check_dtype(v: Any, key: str = "audio_dtype") -> str:
-    if not isinstance(v, str) or v not in AUDIO_DTYPES:
+def validated(model: type[M], data: Any, context: dict[str, Any] | None = None) -> M:
+    """``data`` as the contract's ``model``; the first problem as :class:`InputError` naming
+    the field (422 ``invalid_value`` for a value out of range, else 400 ``bad_field``)."""
+    try:
+        return model.model_validate(data, context=context)
+    except ValidationError as exc:
+        p = problem(exc, model)
         raise InputError(
-            key, f"must be one of {list(AUDIO_DTYPES)}, got {shown(v)}", 422, "invalid_value"
-        )
-    return v
+            p.field,
+            p.message,
+            422 if p.invalid else 400,
+            "invalid_value" if p.invalid else "bad_field",
+        ) from None
 
 
 def check_channel_mask(v: Any, channels: int, key: str = "channel_mask") -> list[bool] | None:

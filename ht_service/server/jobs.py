@@ -21,23 +21,31 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from fastapi import FastAPI, Request
+from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
+from pydantic import ValidationError
+from pydantic_core import PydanticCustomError
 from starlette.datastructures import UploadFile
 from starlette.requests import ClientDisconnect
 
+from client import contract
+from client.contract import (
+    MAX_EPISODES_PER_JOB,
+    MAX_SCORE_FORM_FIELD_BYTES,
+    MAX_SCORE_JSON_BYTES,
+)
 from ht_service import wire
 from ht_service.server.act import limited_request, read_body
-from ht_service.server.errors import ApiError, clean_message
+from ht_service.server.deps import Authorized, State
+from ht_service.server.errors import ERROR_RESPONSES, ApiError, clean_message
 from ht_service.server.inputs import shown
 
 log = logging.getLogger("ht_service.server")
 
-__all__ = ["Job", "JobManager", "install_jobs", "resolve_under_root"]
+__all__ = ["Job", "JobManager", "resolve_under_root", "router"]
 
-MAX_EPISODES_PER_JOB = 10000
-MAX_JSON_BODY = 1 << 20  # POST /v1/score with episode names
-MAX_FORM_FIELD = 4096  # a non-file part of an upload (``stride``)
+MAX_JSON_BODY = MAX_SCORE_JSON_BYTES
+MAX_FORM_FIELD = MAX_SCORE_FORM_FIELD_BYTES
 
 
 def resolve_under_root(root: Path, name: Any) -> Path:
@@ -183,124 +191,169 @@ class JobManager:
 
 
 def _stride(v: Any) -> int:
-    if v is None or v == "":
-        return 1
     try:
-        s = int(v)
-    except (TypeError, ValueError):
-        raise ApiError(
-            400, "bad_field", f"stride must be an int, got {shown(v)}", "stride"
-        ) from None
-    if isinstance(v, bool) or not 1 <= s <= 10000:
-        raise ApiError(
-            422, "invalid_value", f"stride must be in 1..10000, got {shown(v)}", "stride"
-        )
-    return s
+        return contract.parse_stride(v)
+    except PydanticCustomError as exc:
+        status, code = (422, "invalid_value") if exc.type == "invalid_value" else (400, "bad_field")
+        raise ApiError(status, code, f"stride {exc.message()}", "stride") from None
 
 
-def install_jobs(app: FastAPI, state: Any, auth: Any) -> None:
+def _score_request(req: dict[str, Any]) -> contract.ScoreRequest:
+    try:
+        return contract.ScoreRequest.model_validate(req)
+    except ValidationError as exc:
+        p = contract.problem(exc, contract.ScoreRequest)
+        if p.field == "stride":
+            status, code = (422, "invalid_value") if p.invalid else (400, "bad_field")
+            raise ApiError(status, code, f"stride {p.message}", "stride") from None
+        raise ApiError(400, "bad_field", f"{p.field} {p.message}", p.field) from None
+
+
+SCORE_OPENAPI: dict[str, Any] = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/json": {"schema": contract.ScoreRequest.model_json_schema()},
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "properties": {
+                        "episodes": {
+                            "type": "array",
+                            "items": {"type": "string", "format": "binary"},
+                            "description": "episode files (HDF5), one part each",
+                        },
+                        "stride": {"type": "string", "description": "score every n-th step"},
+                    },
+                    "required": ["episodes"],
+                }
+            },
+        },
+    }
+}
+
+router = APIRouter(tags=["score"], dependencies=Authorized)
+
+
+@router.post(
+    "/v1/score",
+    status_code=202,
+    response_model=contract.ScoreJob,
+    openapi_extra=SCORE_OPENAPI,
+    responses=ERROR_RESPONSES,
+)
+async def create_job(request: Request, state: State) -> JSONResponse:
+    """Queue a scoring job: episode names under HT_DATA_ROOT (JSON) or uploaded files."""
     settings = state.settings
-
-    @app.post("/v1/score", dependencies=[auth], status_code=202)
-    async def create_job(request: Request) -> JSONResponse:
-        if state.policy is None or not state.ready:
-            raise ApiError(503, "not_ready", f"server not ready: {state.not_ready_reason}")
-        media = request.headers.get("content-type", "").split(";")[0].strip().lower()
-        job_id = uuid.uuid4().hex[:16]
-        if media == "application/json":
-            body = await read_body(request, MAX_JSON_BODY)
-            try:
-                req = wire.loads_json(body)
-            except wire.WireError as exc:
-                raise ApiError(400, "bad_json", f"body: {exc}") from None
-            if not isinstance(req, dict):
-                raise ApiError(400, "bad_json", "body must be a JSON object")
-            if settings.data_root is None:
-                raise ApiError(
-                    400,
-                    "no_data_root",
-                    "this server has no HT_DATA_ROOT; upload the episode files instead",
-                )
-            names = req.get("episodes")
-            if not isinstance(names, list) or not names or len(names) > MAX_EPISODES_PER_JOB:
-                raise ApiError(
-                    400, "bad_field", "episodes must be a non-empty list of names", "episodes"
-                )
-            paths = [resolve_under_root(settings.data_root, n) for n in names]
-            job = Job(job_id, [str(n) for n in names], paths, _stride(req.get("stride")))
-        elif media == "multipart/form-data":
-            tmp = Path(tempfile.mkdtemp(prefix=f"ht-score-{job_id}-"))
-            try:
-                form = await limited_request(request, settings.max_upload_bytes).form(
-                    max_files=MAX_EPISODES_PER_JOB, max_fields=8, max_part_size=MAX_FORM_FIELD
-                )
-                names, paths = [], []
-                for i, part in enumerate(form.getlist("episodes")):
-                    if not isinstance(part, UploadFile):
-                        raise ApiError(400, "bad_field", "episodes parts must be files", "episodes")
-                    base = Path(part.filename or f"episode_{i}.h5").name or f"episode_{i}.h5"
-                    dest = tmp / f"{i:05d}_{base}"
-                    with open(dest, "wb") as out:
-                        await asyncio.to_thread(shutil.copyfileobj, part.file, out, 1 << 20)
-                    names.append(base)
-                    paths.append(dest)
-                if not paths:
-                    raise ApiError(400, "bad_field", "no 'episodes' file parts", "episodes")
-                stride = form.get("stride")
-                job = Job(
-                    job_id,
-                    names,
-                    paths,
-                    _stride(stride if isinstance(stride, str) else None),
-                    tmpdir=tmp,
-                )
-            except (ApiError, ClientDisconnect):
-                shutil.rmtree(tmp, ignore_errors=True)
-                raise
-            except Exception as exc:  # MultiPartException and friends
-                shutil.rmtree(tmp, ignore_errors=True)
-                detail = getattr(exc, "message", None) or getattr(exc, "detail", None) or str(exc)
-                raise ApiError(400, "bad_message", f"unreadable multipart body: {detail}") from None
-        else:
+    if state.policy is None or not state.ready:
+        raise ApiError(503, "not_ready", f"server not ready: {state.not_ready_reason}")
+    media = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    job_id = uuid.uuid4().hex[:16]
+    if media == "application/json":
+        body = await read_body(request, MAX_JSON_BODY)
+        try:
+            req = wire.loads_json(body)
+        except wire.WireError as exc:
+            raise ApiError(400, "bad_json", f"body: {exc}") from None
+        if not isinstance(req, dict):
+            raise ApiError(400, "bad_json", "body must be a JSON object")
+        if settings.data_root is None:
             raise ApiError(
-                415,
-                "unsupported_media_type",
-                f"Content-Type {media or '(none)'!r}: send application/json (names under the "
-                "data root) or multipart/form-data (uploads)",
+                400,
+                "no_data_root",
+                "this server has no HT_DATA_ROOT; upload the episode files instead",
             )
-        state.jobs.submit(job)
-        # the status at this moment: usually "queued", but the job may have started already
-        return JSONResponse(
-            {"job_id": job.id, "status": job.status, "episodes": len(job.paths)}, status_code=202
+        score = _score_request(req)
+        names = score.episodes
+        paths = [resolve_under_root(settings.data_root, n) for n in names]
+        job = Job(job_id, [str(n) for n in names], paths, score.stride)
+    elif media == "multipart/form-data":
+        tmp = Path(tempfile.mkdtemp(prefix=f"ht-score-{job_id}-"))
+        try:
+            form = await limited_request(request, settings.max_upload_bytes).form(
+                max_files=MAX_EPISODES_PER_JOB, max_fields=8, max_part_size=MAX_FORM_FIELD
+            )
+            names, paths = [], []
+            for i, part in enumerate(form.getlist("episodes")):
+                if not isinstance(part, UploadFile):
+                    raise ApiError(400, "bad_field", "episodes parts must be files", "episodes")
+                base = Path(part.filename or f"episode_{i}.h5").name or f"episode_{i}.h5"
+                dest = tmp / f"{i:05d}_{base}"
+                with open(dest, "wb") as out:
+                    await asyncio.to_thread(shutil.copyfileobj, part.file, out, 1 << 20)
+                names.append(base)
+                paths.append(dest)
+            if not paths:
+                raise ApiError(400, "bad_field", "no 'episodes' file parts", "episodes")
+            stride = form.get("stride")
+            job = Job(
+                job_id,
+                names,
+                paths,
+                _stride(stride if isinstance(stride, str) else None),
+                tmpdir=tmp,
+            )
+        except (ApiError, ClientDisconnect):
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        except Exception as exc:  # MultiPartException and friends
+            shutil.rmtree(tmp, ignore_errors=True)
+            detail = getattr(exc, "message", None) or getattr(exc, "detail", None) or str(exc)
+            raise ApiError(400, "bad_message", f"unreadable multipart body: {detail}") from None
+    else:
+        raise ApiError(
+            415,
+            "unsupported_media_type",
+            f"Content-Type {media or '(none)'!r}: send application/json (names under the "
+            "data root) or multipart/form-data (uploads)",
         )
+    state.jobs.submit(job)
+    # the status at this moment: usually "queued", but the job may have started already
+    return JSONResponse(
+        {"job_id": job.id, "status": job.status, "episodes": len(job.paths)}, status_code=202
+    )
 
-    @app.get("/v1/score/{job_id}", dependencies=[auth])
-    async def job_status(job_id: str) -> dict[str, Any]:
-        return state.jobs.get(job_id).status_dict()
 
-    @app.get("/v1/score/{job_id}/result", dependencies=[auth])
-    async def job_result(job_id: str, format: str = "json", table: str = "steps") -> Response:
-        job = state.jobs.get(job_id)
-        if job.status != "done" or job.result is None:
-            raise ApiError(409, "not_done", f"job {job_id} is {job.status}, not done")
-        if format == "json":
-            return JSONResponse(job.result_dict)
-        if format != "csv":
-            raise ApiError(422, "invalid_value", f"format must be json or csv, got {shown(format)}")
-        if table == "steps":
-            text = job.result.steps_csv(np.asarray(state.policy.action_std, dtype=np.float64))
-        elif table == "episodes":
-            text = job.result.episodes_csv()
-        else:
-            raise ApiError(
-                422, "invalid_value", f"table must be steps or episodes, got {shown(table)}"
-            )
-        return Response(text, media_type="text/csv")
+@router.get("/v1/score/{job_id}", response_model=contract.ScoreStatus, responses=ERROR_RESPONSES)
+async def job_status(job_id: str, state: State) -> dict[str, Any]:
+    """A job's status and progress."""
+    return state.jobs.get(job_id).status_dict()
 
-    @app.delete("/v1/score/{job_id}", dependencies=[auth])
-    async def cancel_job(job_id: str) -> dict[str, Any]:
-        job = state.jobs.get(job_id)
-        job.cancel.set()
-        if job.status == "queued":
-            job.status = "cancelled"
-        return job.status_dict()
+
+@router.get(
+    "/v1/score/{job_id}/result",
+    response_model=contract.ScoreResult,
+    responses={
+        200: {"content": {"text/csv": {"schema": {"type": "string"}}}},
+        409: {"model": contract.ErrorBody, "description": "not_done"},
+        **ERROR_RESPONSES,
+    },
+)
+async def job_result(
+    job_id: str, state: State, format: str = "json", table: str = "steps"
+) -> Response:
+    """A finished job's result: JSON, or CSV (``format=csv``) of the steps or episodes."""
+    job = state.jobs.get(job_id)
+    if job.status != "done" or job.result is None:
+        raise ApiError(409, "not_done", f"job {job_id} is {job.status}, not done")
+    if format == "json":
+        return JSONResponse(job.result_dict)
+    if format != "csv":
+        raise ApiError(422, "invalid_value", f"format must be json or csv, got {shown(format)}")
+    if table == "steps":
+        text = job.result.steps_csv(np.asarray(state.policy.action_std, dtype=np.float64))
+    elif table == "episodes":
+        text = job.result.episodes_csv()
+    else:
+        raise ApiError(422, "invalid_value", f"table must be steps or episodes, got {shown(table)}")
+    return Response(text, media_type="text/csv")
+
+
+@router.delete("/v1/score/{job_id}", response_model=contract.ScoreStatus, responses=ERROR_RESPONSES)
+async def cancel_job(job_id: str, state: State) -> dict[str, Any]:
+    """Cancel a queued or running job."""
+    job = state.jobs.get(job_id)
+    job.cancel.set()
+    if job.status == "queued":
+        job.status = "cancelled"
+    return job.status_dict()

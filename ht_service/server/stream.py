@@ -12,22 +12,22 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from fastapi import APIRouter
+from pydantic import ValidationError
 from starlette.websockets import WebSocket, WebSocketState
 
+from client import contract
+from client.contract import PROTOCOL_VERSION
 from ht_service import wire
 from ht_service.server import batching
+from ht_service.server.deps import State
 from ht_service.server.errors import clean_message
 from ht_service.server.inputs import (
     InputError,
     audio_from_pcm,
     check_audio_array,
-    check_channel_mask,
-    check_dtype,
-    check_request_id,
-    opt_float,
-    req_float,
-    req_int,
     shown,
+    validated,
 )
 from ht_service.server.pool import PoolBusy
 from ht_service.server.session import Hello, StreamSession
@@ -37,8 +37,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("ht_service.server")
 
-PROTOCOL_VERSION = 1
-_MESSAGE_TYPES = frozenset({"hello", "audio", "frame", "act", "ping", "bye"})
+_MESSAGE_TYPES = frozenset(contract.CLIENT_MESSAGES)
 # background encodes stay short, so a chunk never waits long behind one: one frame per session
 # per job (a batched job holds one frame of each session that has one)
 MAX_FRAMES_PER_JOB = 1
@@ -132,30 +131,22 @@ class _Req:
 
 
 def parse_hello(msg: dict[str, Any], policy_default_h: int, horizon: int) -> Hello:
-    """Validate a ``hello`` message (raises InputError; 422 = values out of range)."""
-    proto = msg.get("protocol")
-    if not isinstance(proto, int) or isinstance(proto, bool) or proto != PROTOCOL_VERSION:
-        raise InputError(
-            "protocol", f"version {shown(proto)} is not supported (server speaks 1)", 422
-        )
-    channels = req_int(msg, "audio_channels", 1, 16)
-    rate = req_int(msg, "audio_rate_hz", 8000, 192000)
-    dtype = check_dtype(msg.get("audio_dtype"))
-    camera = req_float(msg, "camera_rate_hz", 1e-3, 240.0)
-    mask = check_channel_mask(msg.get("channel_mask"), channels)
-    mode = msg.get("mode", "request")
-    if not isinstance(mode, str) or mode not in ("request", "tick"):
-        raise InputError("mode", f"must be 'request' or 'tick', got {shown(mode)}", 422)
-    h = msg.get("h", policy_default_h)
-    if not isinstance(h, int) or isinstance(h, bool) or not 1 <= h <= horizon:
-        raise InputError("h", f"must be an int in 1..{horizon} (the horizon), got {shown(h)}", 422)
-    robot_id = msg.get("robot_id")
-    if robot_id is not None and (not isinstance(robot_id, str) or len(robot_id) > 128):
-        raise InputError("robot_id", "must be a string of at most 128 characters")
-    latency = 0.0
-    if msg.get("mic_latency_s") is not None:
-        latency = req_float(msg, "mic_latency_s", 0.0, 1.0)
-    return Hello(channels, rate, dtype, camera, mode, h, mask, robot_id, latency)
+    """Validate a ``hello`` message with the contract (raises InputError; 422 = values out of
+    range; ``h`` must lie in 1..horizon and defaults to the bundle's)."""
+    m = validated(contract.Hello, msg, {"horizon": horizon})
+    h = policy_default_h if m.h is None else m.h
+    latency = 0.0 if m.mic_latency_s is None else m.mic_latency_s
+    return Hello(
+        m.audio_channels,
+        m.audio_rate_hz,
+        m.audio_dtype,
+        m.camera_rate_hz,
+        m.mode,
+        h,
+        m.channel_mask,
+        m.robot_id,
+        latency,
+    )
 
 
 class StreamHandler:
@@ -349,30 +340,28 @@ class StreamHandler:
             hello.mode,
             hello.mic_latency_s,
         )
-        await self._send(
-            {
-                "type": "welcome",
-                "protocol": PROTOCOL_VERSION,
-                "session_id": self.session.id,
-                "bundle_id": policy.bundle_id,
-                "default_bundle": state.default_bundle,
-                "variant": policy.variant,
-                "horizon": policy.horizon,
-                "h": hello.h,
-                "control_rate_hz": policy.control_rate_hz,
-                "frame_offsets": policy.frame_offsets,
-                "camera_rate_hz": policy.camera_rate_hz,
-                "mic_latency_s": hello.mic_latency_s,
-                "audio_window_s": state.audio_window_s,
-                "uses_audio": policy.uses_audio,
-                "limits": {
-                    "max_message_bytes": self.settings.max_message_bytes,
-                    "max_frame_pixels": self.settings.max_frame_pixels,
-                    "max_audio_block_samples": hello.rate_hz,
-                },
-                "server_time": time.time(),
-            }
+        welcome = contract.Welcome(
+            protocol=PROTOCOL_VERSION,
+            session_id=self.session.id,
+            bundle_id=policy.bundle_id,
+            default_bundle=state.default_bundle,
+            variant=policy.variant,
+            horizon=policy.horizon,
+            h=hello.h,
+            control_rate_hz=float(policy.control_rate_hz),
+            frame_offsets=[int(k) for k in policy.frame_offsets],
+            camera_rate_hz=float(policy.camera_rate_hz),
+            mic_latency_s=hello.mic_latency_s,
+            audio_window_s=state.audio_window_s,
+            uses_audio=bool(policy.uses_audio),
+            limits=contract.WelcomeLimits(
+                max_message_bytes=self.settings.max_message_bytes,
+                max_frame_pixels=self.settings.max_frame_pixels,
+                max_audio_block_samples=hello.rate_hz,
+            ),
+            server_time=time.time(),
         )
+        await self._send(welcome.model_dump())
         while True:
             msg = await self._receive(self.settings.session_idle_s, "session idle for too long")
             kind = msg["type"]
@@ -383,16 +372,15 @@ class StreamHandler:
                 elif kind == "frame":
                     self._on_frame(msg)
                 elif kind == "act":
-                    rid = check_request_id(msg.get("request_id"))
-                    t_obs = opt_float(msg, "observation_time")
+                    act = validated(contract.ActMessage, msg)
+                    rid, t_obs = act.request_id, act.observation_time
                     if t_obs is None:
                         t_obs = self.session.default_observation_time()
                     self.session.note_request(t_obs)
                     await self._request(_Req("act", rid, t_obs, None, received))
                 elif kind == "ping":
-                    await self._send(
-                        {"type": "pong", "t": msg.get("t"), "server_time": time.time()}
-                    )
+                    pong = contract.Pong(t=msg.get("t"), server_time=time.time())
+                    await self._send(pong.model_dump())
                 elif kind == "bye":
                     if self._running is not None:
                         with contextlib.suppress(Exception):
@@ -408,15 +396,12 @@ class StreamHandler:
     def _on_audio(self, msg: dict[str, Any], received: float) -> None:
         assert self.session is not None
         hello = self.session.hello
-        first = req_int(msg, "first_sample_index", 0, 2**62)
-        capture_time = req_float(msg, "capture_time")
-        has_pcm, has_arr = "pcm" in msg, "samples" in msg
-        if has_pcm == has_arr:
-            raise InputError("audio", "give exactly one of 'pcm' and 'samples'")
-        if has_pcm:
-            samples = audio_from_pcm(msg["pcm"], hello.channels, hello.dtype)
+        m = validated(contract.AudioMessage, msg)
+        first, capture_time = m.first_sample_index, m.capture_time
+        if m.pcm is not None:
+            samples = audio_from_pcm(m.pcm, hello.channels, hello.dtype)
         else:
-            samples = check_audio_array(msg["samples"], hello.channels, hello.dtype, "samples")
+            samples = check_audio_array(m.samples, hello.channels, hello.dtype, "samples")
         if samples.shape[0] == 0:
             return
         self.session.push_audio(samples, first, capture_time)
@@ -425,11 +410,9 @@ class StreamHandler:
 
     def _on_frame(self, msg: dict[str, Any]) -> None:
         assert self.session is not None
-        capture_time = req_float(msg, "capture_time")
-        has_jpeg, has_img = "jpeg" in msg, "image" in msg
-        if has_jpeg == has_img:
-            raise InputError("frame", "give exactly one of 'jpeg' and 'image'")
-        raw = msg["jpeg"] if has_jpeg else msg["image"]
+        m = validated(contract.FrameMessage, msg)
+        capture_time = m.capture_time
+        raw = m.jpeg if m.jpeg is not None else m.image
         try:
             self.session.add_frame(raw, capture_time)
         except InputError as exc:
@@ -483,14 +466,11 @@ class StreamHandler:
         if why is not None:
             if req.kind == "act":
                 await self._send(
-                    {
-                        "type": "error",
-                        "code": why,
-                        "message": "no frame received yet"
-                        if why == "no_frames"
-                        else "no audio received yet",
-                        "request_id": req.request_id,
-                    }
+                    _error(
+                        why,
+                        "no frame received yet" if why == "no_frames" else "no audio received yet",
+                        req.request_id,
+                    )
                 )
             return
         if self._running is not None and not self._running.done():
@@ -499,12 +479,11 @@ class StreamHandler:
             if old is not None:
                 if old.kind == "act":
                     await self._send(
-                        {
-                            "type": "error",
-                            "code": "superseded",
-                            "message": "a newer act request replaced this one before it started",
-                            "request_id": old.request_id,
-                        }
+                        _error(
+                            "superseded",
+                            "a newer act request replaced this one before it started",
+                            old.request_id,
+                        )
                     )
                 else:
                     self._skipped_ticks += 1
@@ -527,14 +506,7 @@ class StreamHandler:
                         req.kind, self.session.compute, req.observation_time
                     )
             except PoolBusy as exc:
-                await self._send(
-                    {
-                        "type": "error",
-                        "code": "busy",
-                        "message": str(exc),
-                        "request_id": req.request_id,
-                    }
-                )
+                await self._send(_error("busy", str(exc), req.request_id))
             except InputError as exc:
                 self._fail(SessionClose(4400, str(exc)))
                 return
@@ -542,16 +514,26 @@ class StreamHandler:
                 log.exception("%s: inference failed", self.label)
                 self.metrics.errors_total.labels(kind="inference").inc()
                 await self._send(
-                    {
-                        "type": "error",
-                        "code": "inference_failed",
-                        "message": f"inference failed ({type(exc).__name__}); see the server log",
-                        "request_id": req.request_id,
-                    }
+                    _error(
+                        "inference_failed",
+                        f"inference failed ({type(exc).__name__}); see the server log",
+                        req.request_id,
+                    )
                 )
             else:
                 res.value.timings["audio_wait_ms"] = waited * 1e3
-                await self._send_chunk(req, res, started)
+                try:
+                    await self._send_chunk(req, res, started)
+                except ValidationError:  # e.g. NaN actions: never sent as a chunk
+                    log.exception("%s: the computed chunk breaks the contract", self.label)
+                    self.metrics.errors_total.labels(kind="inference").inc()
+                    await self._send(
+                        _error(
+                            "inference_failed",
+                            "inference gave an invalid chunk; see the server log",
+                            req.request_id,
+                        )
+                    )
             req, self._pending = self._pending, None
 
     async def _wait_for_audio(self, observation_time: float) -> float:
@@ -587,30 +569,53 @@ class StreamHandler:
         timings["compute_ms"] = res.compute_s * 1e3
         self.metrics.frames_cache_hits_total.inc(int(timings.get("frames_cached", 0)))
         skipped, self._skipped_ticks = self._skipped_ticks, 0
-        msg = {
-            "type": "chunk",
-            "request_id": req.request_id,
-            "tick": req.tick,
-            "observation_time": req.observation_time,
-            "actions": np.asarray(out.actions, dtype=np.float32),
-            "horizon": p.horizon,
-            "h": self.session.hello.h,
-            "control_dt_s": 1.0 / p.control_rate_hz,
-            "audio_end_sample": out.audio_end_sample,
-            "audio_end_time": out.audio_end_time,
-            "audio_wanted_end_sample": out.audio_wanted_end_sample,
-            "audio_real_fraction": out.audio_real_fraction,
-            "audio_gap_fraction": out.audio_gap_fraction,
-            "frame_times": out.frame_times,
-            "skipped_ticks": skipped,
-            "timings": timings,
-        }
-        timings["total_ms"] = (time.perf_counter() - req.received) * 1e3
-        msg["server_time"] = time.time()
+        chunk = contract.Chunk(
+            request_id=req.request_id,
+            tick=req.tick,
+            observation_time=float(req.observation_time),
+            actions=np.asarray(out.actions, dtype=np.float32),
+            horizon=p.horizon,
+            h=self.session.hello.h,
+            control_dt_s=1.0 / p.control_rate_hz,
+            audio_end_sample=_int_or_none(out.audio_end_sample),
+            audio_end_time=_float_or_none(out.audio_end_time),
+            audio_wanted_end_sample=_int_or_none(out.audio_wanted_end_sample),
+            audio_real_fraction=float(out.audio_real_fraction),
+            audio_gap_fraction=float(out.audio_gap_fraction),
+            frame_times=[float(t) for t in out.frame_times],
+            skipped_ticks=skipped,
+            timings={k: float(v) for k, v in timings.items()},
+        )
+        chunk.timings["total_ms"] = (time.perf_counter() - req.received) * 1e3
+        chunk.server_time = time.time()
+        msg = chunk.model_dump()
         await self._send(msg)
         self.metrics.request_seconds.labels(endpoint=f"ws_{req.kind}").observe(
             time.perf_counter() - req.received
         )
+
+
+router = APIRouter(tags=["stream"])
+
+
+@router.websocket("/v1/stream")
+async def stream(ws: WebSocket, state: State) -> None:
+    """One streaming session per connection (docs/protocol.md §5); the token is checked in the
+    session (header or hello), so the close code can say why."""
+    await StreamHandler(ws, state).run()
+
+
+def _int_or_none(v: Any) -> int | None:
+    return None if v is None else int(v)
+
+
+def _float_or_none(v: Any) -> float | None:
+    return None if v is None else float(v)
+
+
+def _error(code: str, message: str, request_id: Any) -> dict[str, Any]:
+    """A non-fatal ``error`` message (the contract's ``ErrorMessage``)."""
+    return contract.ErrorMessage(code=code, message=message, request_id=request_id).model_dump()
 
 
 def _log_task_error(task: asyncio.Future[Any]) -> None:

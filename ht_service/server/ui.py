@@ -406,12 +406,14 @@ def _length(x: Any) -> int | None:
 
 
 def _demand_fraction(state: Any, hello: dict[str, Any]) -> float | None:
-    """This session's share of the compute budget, as admission counts it."""
+    """This session's share of the compute budget, as admission counts it alone (its encoder
+    calls not batched with other sessions')."""
     cap = getattr(state, "capacity", None)
     try:
         h = hello.get("h") or getattr(state.policy, "default_h", 1)
         demand = cap.demand(float(hello["camera_rate_hz"]), int(h))
-        return float(demand / cap.budget) if cap.budget > 0 else None
+        cost = cap.cost(demand, 1.0)  # worker-seconds per second, its encoder calls unbatched
+        return float(cost / cap.budget) if cap.budget > 0 else None
     except Exception:
         return None
 
@@ -603,7 +605,7 @@ class LiveUi:
 # -- auth and routes ---------------------------------------------------------------------------
 
 
-def _ui_auth_check(state: Any, request: Request) -> None:
+def ui_auth_check(state: Any, request: Request) -> None:
     """The service's bearer token (header), or the page's cookie holding it; with no token the
     service's own rule (loopback clients only) applies."""
     token = getattr(state.settings, "token", None)
@@ -638,7 +640,7 @@ def install_ui(app: FastAPI, state: Any, auth: Any = None) -> LiveRegistry:
     ui = LiveUi(state, registry)
 
     def _guard(request: Request) -> None:
-        _ui_auth_check(state, request)
+        ui_auth_check(state, request)
 
     guard = Depends(_guard)
 
@@ -655,7 +657,7 @@ def install_ui(app: FastAPI, state: Any, auth: Any = None) -> LiveRegistry:
     @app.get("/ui", include_in_schema=False)
     async def page(request: Request) -> Response:
         try:
-            _ui_auth_check(state, request)
+            ui_auth_check(state, request)
         except ApiError as exc:
             if exc.status != 401:
                 raise
@@ -683,7 +685,8 @@ def install_ui(app: FastAPI, state: Any, auth: Any = None) -> LiveRegistry:
                 _LOGIN.format(message="that token was not accepted"), status_code=401
             )
         resp = RedirectResponse("/ui", status_code=303)
-        resp.set_cookie(COOKIE, token, httponly=True, samesite="strict", path="/ui")
+        # path "/": the API's own docs page (/docs, /openapi.json) accepts the cookie too
+        resp.set_cookie(COOKIE, token, httponly=True, samesite="strict", path="/")
         return resp
 
     @app.get("/ui/static/{name}", dependencies=[guard], include_in_schema=False)
