@@ -1,172 +1,175 @@
-"""Server settings, all from environment variables (documented in docs/serving.md)."""
+"""Server settings: a typed model read from ``HT_*`` environment variables with
+pydantic-settings (each variable, its default and its range: docs/serving.md).
+
+``Settings(...)`` takes keyword arguments only (the environment is not read: tests and embedding
+code get exactly what they pass); ``Settings.from_env()`` reads the environment (or a given
+mapping) and raises ValueError naming the bad variable.
+"""
 
 from __future__ import annotations
 
+import contextvars
 import ipaddress
 import os
 import sys
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
+
+from pydantic import Field, ValidationError, field_validator
+from pydantic_settings import BaseSettings, EnvSettingsSource, SettingsConfigDict
+
+from client.contract import MAX_MESSAGE_BYTES
 
 __all__ = ["Settings", "bind_is_loopback", "detect_bind_host"]
 
+ENV_PREFIX = "HT_"
 _TRUE = {"1", "true", "yes", "on"}
 _FALSE = {"0", "false", "no", "off", ""}
+# the mapping Settings.from_env reads, while it builds the model
+_ENVIRON: contextvars.ContextVar[Mapping[str, str] | None] = contextvars.ContextVar(
+    "ht_settings_environ", default=None
+)
 
 
-def _bool(name: str, raw: str) -> bool:
-    v = raw.strip().lower()
-    if v in _TRUE:
-        return True
-    if v in _FALSE:
-        return False
-    raise ValueError(f"{name} must be 0/1 (or true/false), got {raw!r}")
+class _MappingEnv(EnvSettingsSource):
+    """pydantic-settings' environment source over a given mapping instead of ``os.environ``;
+    an empty variable counts as unset, except a boolean one, where it is false (as before)."""
+
+    def __init__(self, settings_cls: type[BaseSettings], environ: Mapping[str, str]) -> None:
+        self._environ = environ
+        super().__init__(settings_cls)
+
+    def _load_env_vars(self) -> Mapping[str, str | None]:
+        bools = {
+            ENV_PREFIX + name.upper()
+            for name, f in Settings.model_fields.items()
+            if f.annotation in (bool, "bool")
+        }
+        # keys lower-cased, as pydantic-settings' own source does when not case-sensitive
+        return {
+            k.lower(): ("false" if v.strip() == "" else v) if k in bools else v
+            for k, v in self._environ.items()
+            if k.startswith(ENV_PREFIX) and (v.strip() != "" or k in bools)
+        }
 
 
-def _ranged(name: str, raw: str, lo: float, hi: float, cast: type, what: str) -> Any:
-    """``raw`` parsed by ``cast`` and checked to lie in ``lo..hi``; ``what`` names the type."""
-    try:
-        v = cast(raw.strip())
-    except ValueError:
-        raise ValueError(f"{name} must be {what}, got {raw!r}") from None
-    if not lo <= v <= hi:
-        raise ValueError(f"{name} must be in {lo}..{hi}, got {v}")
-    return v
+def _env_name(field: str) -> str:
+    return ENV_PREFIX + field.upper()
 
 
-def _int(name: str, raw: str, lo: int, hi: int) -> int:
-    return _ranged(name, raw, lo, hi, int, "an integer")
+class Settings(BaseSettings):
+    """Everything configurable about the server; each field is the variable ``HT_<NAME>``."""
 
+    model_config = SettingsConfigDict(
+        env_prefix=ENV_PREFIX, case_sensitive=False, frozen=True, extra="ignore"
+    )
 
-def _float(name: str, raw: str, lo: float, hi: float) -> float:
-    return _ranged(name, raw, lo, hi, float, "a number")
+    bundle: Path | None = Field(default=None, description="None = the committed default bundle")
+    token: str | None = Field(default=None, description="HT_TOKEN (or HT_TOKEN_FILE)")
+    host: str | None = Field(default=None, description="the bind address (python -m ...server)")
+    port: int = Field(default=8000, ge=0, le=65535)
+    allow_remote: bool = Field(default=False, description="a non-loopback bind without a token")
+    max_message_bytes: int = Field(default=MAX_MESSAGE_BYTES, ge=1024, le=1 << 31)
+    max_upload_bytes: int = Field(default=256 * 1024 * 1024, ge=1024, le=1 << 40)
+    max_frame_pixels: int = Field(default=4096 * 4096, ge=64, le=1 << 28)
+    max_frame_side: int = Field(default=4096, ge=8, le=1 << 16)
+    max_frame_aspect: float = Field(default=4.0, ge=1.0, le=1000.0)
+    max_sessions: int = Field(default=16, ge=1, le=4096)
+    max_pending: int = Field(default=64, ge=1, le=1 << 16, description="WebSockets before hello")
+    max_pending_per_peer: int = Field(default=8, ge=1, le=1 << 16)
+    admission: bool = Field(default=True, description="refuse sessions beyond the capacity")
+    capacity: float | None = Field(default=None, ge=0.01, le=1e6, description="None: measure")
+    max_queue: int = Field(default=64, ge=1, le=1 << 20)
+    infer_workers: int | None = Field(
+        default=None, ge=1, le=256, description="None: CPUs // threads"
+    )
+    ort_threads: int | None = Field(default=None, ge=1, le=256, description="None: min(4, CPUs)")
+    hello_timeout_s: float = Field(default=5.0, ge=0.01, le=3600.0)
+    session_idle_s: float = Field(default=60.0, ge=0.01, le=86400.0)
+    header_timeout_s: float = Field(default=10.0, ge=0.1, le=3600.0)
+    body_timeout_s: float = Field(default=10.0, ge=0.1, le=3600.0)
+    body_min_rate: int = Field(default=16384, ge=1, le=1 << 30, description="bytes/s a body needs")
+    audio_wait_s: float = Field(default=0.15, ge=0.0, le=10.0)
+    audio_history_s: float = Field(default=0.5, ge=0.0, le=60.0)
+    data_root: Path | None = Field(default=None, description="where scoring may name episodes")
+    max_jobs: int = Field(default=32, ge=1, le=1 << 16)
+    score_batch: int = Field(default=16, ge=1, le=4096)
+    debug_infer_delay_s: float = Field(default=0.0, ge=0.0, le=60.0, description="testing only")
+    verify_bundle: bool = True
+    keep_warm: str = Field(default="sessions", description="off | sessions | always (warm.py)")
+    device: str = Field(default="cpu", description="cpu | cuda[:N] | tensorrt[:N]")
+    batch: bool = Field(default=True, description="sessions' encoder calls batched together")
+    batch_max: int = Field(default=8, ge=1, le=256)
+    batch_wait_ms: float = Field(default=2.0, ge=0.0, le=100.0)
+    frame_skip: bool = Field(default=True, description="frames no chunk can select: not encoded")
 
+    _SECRETS: ClassVar[tuple[str, ...]] = ("token",)
 
-@dataclass(frozen=True)
-class Settings:
-    """Everything configurable about the server. ``Settings.from_env()`` reads ``HT_*``."""
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: Any,
+        env_settings: Any,
+        dotenv_settings: Any,
+        file_secret_settings: Any,
+    ) -> tuple[Any, ...]:
+        environ = _ENVIRON.get()
+        if environ is None:  # Settings(...): the arguments and the defaults only
+            return (init_settings,)
+        return (init_settings, _MappingEnv(settings_cls, environ))
 
-    bundle: Path | None = None  # HT_BUNDLE; None = the committed default bundle
-    token: str | None = None  # HT_TOKEN (or HT_TOKEN_FILE)
-    host: str | None = None  # HT_HOST: the bind address (python -m ht_service.server uses it)
-    port: int = 8000  # HT_PORT
-    allow_remote: bool = False  # HT_ALLOW_REMOTE: allow a non-loopback bind without a token
-    max_message_bytes: int = 4 * 1024 * 1024  # HT_MAX_MESSAGE_BYTES (WS messages, /v1/act)
-    max_upload_bytes: int = 256 * 1024 * 1024  # HT_MAX_UPLOAD_BYTES (scoring uploads)
-    max_frame_pixels: int = 4096 * 4096  # HT_MAX_FRAME_PIXELS
-    max_frame_side: int = 4096  # HT_MAX_FRAME_SIDE: longest image side, from the header
-    max_frame_aspect: float = 4.0  # HT_MAX_FRAME_ASPECT: long side / short side, from the header
-    max_sessions: int = 16  # HT_MAX_SESSIONS
-    max_pending: int = 64  # HT_MAX_PENDING: WebSockets waiting for their hello, in total
-    max_pending_per_peer: int = 8  # HT_MAX_PENDING_PER_PEER: ... from one client address
-    admission: bool = True  # HT_ADMISSION: refuse sessions beyond the measured capacity
-    capacity: float | None = None  # HT_CAPACITY: robots at the bundle's rates (None: measure)
-    max_queue: int = 64  # HT_MAX_QUEUE: inference jobs waiting for a worker
-    infer_workers: int | None = None  # HT_INFER_WORKERS (None: CPUs // threads per graph)
-    ort_threads: int | None = None  # HT_ORT_THREADS: threads per graph (None: min(4, CPUs))
-    hello_timeout_s: float = 5.0  # HT_HELLO_TIMEOUT_S
-    session_idle_s: float = 60.0  # HT_SESSION_IDLE_S
-    header_timeout_s: float = 10.0  # HT_HEADER_TIMEOUT_S: a request's headers must arrive within
-    body_timeout_s: float = 10.0  # HT_BODY_TIMEOUT_S: grace before the body rate is enforced
-    body_min_rate: int = 16384  # HT_BODY_MIN_RATE: bytes per second a request body must average
-    audio_wait_s: float = 0.15  # HT_AUDIO_WAIT_S: how long a chunk waits for its window's audio
-    audio_history_s: float = 0.5  # HT_AUDIO_HISTORY_S: audio kept behind the newest sample
-    data_root: Path | None = None  # HT_DATA_ROOT: where scoring requests may name episodes
-    max_jobs: int = 32  # HT_MAX_JOBS: finished scoring jobs kept in memory
-    score_batch: int = 16  # HT_SCORE_BATCH: steps per batched forward in scoring
-    debug_infer_delay_s: float = 0.0  # HT_DEBUG_INFER_DELAY_S: testing only, slows inference
-    verify_bundle: bool = True  # HT_VERIFY_BUNDLE: re-check hashes at load
-    keep_warm: str = "sessions"  # HT_KEEP_WARM: off | sessions | always (server/warm.py)
-    device: str = "cpu"  # HT_DEVICE: cpu | cuda[:N] | tensorrt[:N] (runtime.parse_device)
-    batch: bool = True  # HT_BATCH: sessions' encoder calls batched together (server/batching.py)
-    batch_max: int = 8  # HT_BATCH_MAX: most rows (chunks, frames) in one batched call
-    batch_wait_ms: float = 2.0  # HT_BATCH_WAIT_MS: how long a batch may wait for more items
-    frame_skip: bool = True  # HT_FRAME_SKIP: frames no coming chunk can select are not encoded
-    extra: Mapping[str, str] = field(default_factory=dict)
+    @field_validator("bundle", "data_root")
+    @classmethod
+    def _expand(cls, v: Path | None) -> Path | None:
+        return None if v is None else v.expanduser()
+
+    @field_validator("token")
+    @classmethod
+    def _token(cls, v: str | None) -> str | None:
+        if v is not None and len(v) < 8:
+            raise ValueError("must be at least 8 characters")
+        return v
+
+    @field_validator("host")
+    @classmethod
+    def _host(cls, v: str | None) -> str | None:
+        return None if v is None else v.strip()
+
+    @field_validator("keep_warm")
+    @classmethod
+    def _keep_warm(cls, v: str) -> str:
+        from ht_service.server.warm import KEEP_WARM_MODES
+
+        mode = v.strip().lower()
+        if mode not in KEEP_WARM_MODES:
+            raise ValueError(f"must be one of {', '.join(KEEP_WARM_MODES)}, got {v!r}")
+        return mode
+
+    @field_validator("device")
+    @classmethod
+    def _device(cls, v: str) -> str:
+        from ht_service.runtime import parse_device
+
+        return str(parse_device(v))
 
     @classmethod
     def from_env(cls, env: Mapping[str, str] | None = None) -> Settings:
-        """Read ``HT_*`` variables; raises ValueError naming the bad variable."""
-        e = os.environ if env is None else env
-        kw: dict[str, object] = {}
-        if e.get("HT_BUNDLE"):
-            kw["bundle"] = Path(e["HT_BUNDLE"]).expanduser()
-        token = e.get("HT_TOKEN") or None
-        if not token and e.get("HT_TOKEN_FILE"):
-            token = Path(e["HT_TOKEN_FILE"]).read_text(encoding="utf-8").strip() or None
-        if token is not None and len(token) < 8:
-            raise ValueError("HT_TOKEN must be at least 8 characters")
-        kw["token"] = token
-        if e.get("HT_HOST"):
-            kw["host"] = e["HT_HOST"].strip()
-        if e.get("HT_PORT"):
-            kw["port"] = _int("HT_PORT", e["HT_PORT"], 0, 65535)
-        if "HT_ALLOW_REMOTE" in e:
-            kw["allow_remote"] = _bool("HT_ALLOW_REMOTE", e["HT_ALLOW_REMOTE"])
-        ints = {
-            "max_message_bytes": ("HT_MAX_MESSAGE_BYTES", 1024, 1 << 31),
-            "max_upload_bytes": ("HT_MAX_UPLOAD_BYTES", 1024, 1 << 40),
-            "max_frame_pixels": ("HT_MAX_FRAME_PIXELS", 64, 1 << 28),
-            "max_frame_side": ("HT_MAX_FRAME_SIDE", 8, 1 << 16),
-            "max_sessions": ("HT_MAX_SESSIONS", 1, 4096),
-            "max_pending": ("HT_MAX_PENDING", 1, 1 << 16),
-            "max_pending_per_peer": ("HT_MAX_PENDING_PER_PEER", 1, 1 << 16),
-            "body_min_rate": ("HT_BODY_MIN_RATE", 1, 1 << 30),
-            "max_queue": ("HT_MAX_QUEUE", 1, 1 << 20),
-            "infer_workers": ("HT_INFER_WORKERS", 1, 256),
-            "ort_threads": ("HT_ORT_THREADS", 1, 256),
-            "max_jobs": ("HT_MAX_JOBS", 1, 1 << 16),
-            "score_batch": ("HT_SCORE_BATCH", 1, 4096),
-            "batch_max": ("HT_BATCH_MAX", 1, 256),
-        }
-        for attr, (name, lo, hi) in ints.items():
-            if e.get(name):
-                kw[attr] = _int(name, e[name], lo, hi)
-        floats = {
-            "hello_timeout_s": ("HT_HELLO_TIMEOUT_S", 0.01, 3600.0),
-            "session_idle_s": ("HT_SESSION_IDLE_S", 0.01, 86400.0),
-            "header_timeout_s": ("HT_HEADER_TIMEOUT_S", 0.1, 3600.0),
-            "body_timeout_s": ("HT_BODY_TIMEOUT_S", 0.1, 3600.0),
-            "max_frame_aspect": ("HT_MAX_FRAME_ASPECT", 1.0, 1000.0),
-            "audio_wait_s": ("HT_AUDIO_WAIT_S", 0.0, 10.0),
-            "audio_history_s": ("HT_AUDIO_HISTORY_S", 0.0, 60.0),
-            "debug_infer_delay_s": ("HT_DEBUG_INFER_DELAY_S", 0.0, 60.0),
-            "batch_wait_ms": ("HT_BATCH_WAIT_MS", 0.0, 100.0),
-        }
-        for attr, (name, lo, hi) in floats.items():
-            if e.get(name):
-                kw[attr] = _float(name, e[name], lo, hi)
-        if e.get("HT_DATA_ROOT"):
-            kw["data_root"] = Path(e["HT_DATA_ROOT"]).expanduser()
-        if "HT_ADMISSION" in e:
-            kw["admission"] = _bool("HT_ADMISSION", e["HT_ADMISSION"])
-        if e.get("HT_CAPACITY"):
-            kw["capacity"] = _float("HT_CAPACITY", e["HT_CAPACITY"], 0.01, 1e6)
-        for attr, name in (("batch", "HT_BATCH"), ("frame_skip", "HT_FRAME_SKIP")):
-            if name in e:
-                kw[attr] = _bool(name, e[name])
-        if e.get("HT_DEVICE"):
-            from ht_service.runtime import parse_device
-
-            try:
-                kw["device"] = str(parse_device(e["HT_DEVICE"]))
-            except ValueError as exc:
-                raise ValueError(f"HT_DEVICE: {exc}") from None
-        if "HT_VERIFY_BUNDLE" in e:
-            kw["verify_bundle"] = _bool("HT_VERIFY_BUNDLE", e["HT_VERIFY_BUNDLE"])
-        if e.get("HT_KEEP_WARM"):
-            from ht_service.server.warm import KEEP_WARM_MODES
-
-            mode = e["HT_KEEP_WARM"].strip().lower()
-            if mode not in KEEP_WARM_MODES:
-                raise ValueError(
-                    f"HT_KEEP_WARM must be one of {', '.join(KEEP_WARM_MODES)}, "
-                    f"got {e['HT_KEEP_WARM']!r}"
-                )
-            kw["keep_warm"] = mode
-        return cls(**kw)  # type: ignore[arg-type]
+        """Read ``HT_*`` variables (``env``, default ``os.environ``); raises ValueError naming
+        the bad variable. ``HT_TOKEN_FILE`` names a file holding the token (when HT_TOKEN is
+        unset)."""
+        e = dict(os.environ if env is None else env)
+        if not e.get("HT_TOKEN") and e.get("HT_TOKEN_FILE"):
+            e["HT_TOKEN"] = Path(e["HT_TOKEN_FILE"]).read_text(encoding="utf-8").strip()
+        e.pop("HT_TOKEN_FILE", None)
+        reset = _ENVIRON.set(e)
+        try:
+            return cls()
+        except ValidationError as exc:
+            raise ValueError(_env_problem(exc, e)) from None
+        finally:
+            _ENVIRON.reset(reset)
 
     @property
     def image_limits(self) -> Any:
@@ -185,13 +188,38 @@ class Settings:
     def public(self) -> dict[str, object]:
         """The settings without secrets (for logs and /v1/model)."""
         out: dict[str, object] = {}
-        for f in fields(self):
-            if f.name in ("token", "extra"):
+        for name in type(self).model_fields:
+            if name in self._SECRETS:
                 continue
-            v = getattr(self, f.name)
-            out[f.name] = str(v) if isinstance(v, Path) else v
+            v = getattr(self, name)
+            out[name] = str(v) if isinstance(v, Path) else v
         out["token_configured"] = self.token is not None
         return out
+
+
+def _env_problem(exc: ValidationError, env: Mapping[str, str]) -> str:
+    """The first error as ``HT_<NAME> must be ..., got ...``: the variable and its limit."""
+    err = exc.errors(include_url=False)[0]
+    field = str(err["loc"][0]) if err.get("loc") else "?"
+    name = _env_name(field)
+    raw = env.get(name, env.get(name.lower(), err.get("input")))
+    kind = err["type"]
+    ctx = err.get("ctx") or {}
+    if kind == "int_parsing" or kind == "int_from_float":
+        return f"{name} must be an integer, got {raw!r}"
+    if kind == "float_parsing":
+        return f"{name} must be a number, got {raw!r}"
+    if kind == "bool_parsing":
+        return f"{name} must be 0/1 (or true/false), got {raw!r}"
+    if kind in ("greater_than_equal", "less_than_equal", "greater_than", "less_than"):
+        f = Settings.model_fields[field]
+        lo = next((m.ge for m in f.metadata if getattr(m, "ge", None) is not None), None)
+        hi = next((m.le for m in f.metadata if getattr(m, "le", None) is not None), None)
+        return f"{name} must be in {lo}..{hi}, got {err.get('input')}"
+    if kind == "value_error":
+        cause = ctx.get("error")
+        return f"{name} {cause}" if name != "HT_DEVICE" else f"{name}: {cause}"
+    return f"{name}: {err.get('msg')} (got {raw!r})"
 
 
 def bind_is_loopback(host: str | None) -> bool:
