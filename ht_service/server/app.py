@@ -28,7 +28,7 @@ from ht_service.bundle import (
 )
 from ht_service.policy.provenance import manifest_weights
 from ht_service.server import act, guard, jobs, stream
-from ht_service.server.deps import Authorized, State, require_token
+from ht_service.server.deps import Authorized, State
 from ht_service.server.errors import (
     CLIENT_GONE,
     ERROR_RESPONSES,
@@ -40,7 +40,7 @@ from ht_service.server.jobs import JobManager
 from ht_service.server.metrics import Metrics
 from ht_service.server.pool import InferencePool
 from ht_service.server.settings import Settings, bind_is_loopback, detect_bind_host
-from ht_service.server.ui import install_ui
+from ht_service.server.ui import install_ui, ui_guard
 
 log = logging.getLogger("ht_service.server")
 
@@ -407,15 +407,9 @@ async def model_info(state: State) -> dict[str, Any]:
     return out
 
 
-def _docs_auth(request: Request, state: State) -> None:
-    """The token as for every route, or the live page's login cookie (a browser cannot set
-    the header, and /docs fetches /openapi.json from the page)."""
-    from ht_service.server.ui import ui_auth_check
-
-    ui_auth_check(state, request)
-
-
-docs = APIRouter(dependencies=[Depends(_docs_auth)], include_in_schema=False)
+# the token as for every route, or the live page's login cookie (a browser cannot set the
+# header, and /docs fetches /openapi.json from the page)
+docs = APIRouter(dependencies=[Depends(ui_guard)], include_in_schema=False)
 
 
 @docs.get("/openapi.json")
@@ -501,5 +495,5 @@ def create_app(
     app.add_middleware(QuietDisconnectMiddleware)
     for router in (health, model, act.router, jobs.router, stream.router, docs):
         app.include_router(router)
-    install_ui(app, state, Depends(require_token))
+    install_ui(app)  # the /v1/stream tap and the live page (/ui)
     return app

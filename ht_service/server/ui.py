@@ -26,16 +26,18 @@ import time
 import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
-from fastapi import Depends, FastAPI, Request
+from fastapi import APIRouter, Depends, FastAPI, Request
 from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Response
+from starlette.requests import HTTPConnection
 
 from ht_service import wire
+from ht_service.server.deps import State
 from ht_service.server.errors import ApiError
 
-__all__ = ["LiveRegistry", "install_ui"]
+__all__ = ["LiveRegistry", "install_ui", "router", "ui_auth_check", "ui_guard"]
 
 log = logging.getLogger("ht_service.server")
 
@@ -625,77 +627,92 @@ _LOGIN = """<!doctype html><html><head><meta charset="utf-8"><title>hearing-touc
 autofocus><button type="submit" id="login">open</button></form></body></html>"""
 
 
-def install_ui(app: FastAPI, state: Any, auth: Any = None) -> LiveRegistry:
-    """Mount ``/ui`` and ``/ui/api/live`` and the ``/v1/stream`` tap; returns the registry.
-
-    ``auth`` is the app's bearer-token dependency (as for ``install_act``); the page's routes
-    use an equivalent that also accepts the cookie the login form sets. Idempotent.
-    """
+def install_ui(app: FastAPI, state: Any = None, auth: Any = None) -> LiveRegistry:
+    """Add the ``/v1/stream`` tap and the page's :data:`router` to ``app``; returns the
+    registry. Idempotent (``create_app`` does it). The routes take the service state and the
+    token check as dependencies, so ``state`` and ``auth`` are not needed (accepted for
+    callers that pass them)."""
     existing = getattr(app.state, "ht_ui", None)
     if existing is not None:
         return existing
     registry = LiveRegistry()
     app.state.ht_ui = registry
     app.add_middleware(StreamTap, registry=registry)
-    ui = LiveUi(state, registry)
-
-    def _guard(request: Request) -> None:
-        ui_auth_check(state, request)
-
-    guard = Depends(_guard)
-
-    def _asset(name: str) -> Response:
-        path = STATIC_DIR / name
-        if path.suffix not in _STATIC_TYPES or not path.is_file():
-            raise ApiError(404, "not_found", f"no asset {name!r}")
-        return Response(
-            path.read_bytes(),
-            media_type=_STATIC_TYPES[path.suffix],
-            headers={"Cache-Control": "no-cache"},
-        )
-
-    @app.get("/ui", include_in_schema=False)
-    async def page(request: Request) -> Response:
-        try:
-            ui_auth_check(state, request)
-        except ApiError as exc:
-            if exc.status != 401:
-                raise
-            msg = "this server needs its token (HT_TOKEN)"
-            if request.cookies.get(COOKIE):
-                msg = "that token was not accepted"
-            return HTMLResponse(_LOGIN.format(message=msg), status_code=401)
-        return _asset("index.html")
-
-    @app.get("/", include_in_schema=False)
-    async def root() -> Response:
-        return RedirectResponse("/ui", status_code=307)
-
-    @app.get("/ui/login.css", include_in_schema=False)
-    async def login_css() -> Response:
-        return _asset("style.css")  # no data in it: the login page needs it before the token
-
-    @app.post("/ui/login", include_in_schema=False)
-    async def login(request: Request) -> Response:
-        body = (await request.body())[:4096].decode("utf-8", errors="replace")
-        token = (urllib.parse.parse_qs(body).get("token") or [""])[0]
-        if not state.token_ok(token):
-            state.metrics.errors_total.labels(kind="unauthorized").inc()
-            return HTMLResponse(
-                _LOGIN.format(message="that token was not accepted"), status_code=401
-            )
-        resp = RedirectResponse("/ui", status_code=303)
-        # path "/": the API's own docs page (/docs, /openapi.json) accepts the cookie too
-        resp.set_cookie(COOKIE, token, httponly=True, samesite="strict", path="/")
-        return resp
-
-    @app.get("/ui/static/{name}", dependencies=[guard], include_in_schema=False)
-    async def static(name: str) -> Response:
-        return _asset(name)
-
-    @app.get("/ui/api/live", dependencies=[guard], include_in_schema=False)
-    async def live(session: str | None = None, frames: int = 1) -> JSONResponse:
-        snap = await ui.snapshot(session, with_frames=bool(frames))
-        return JSONResponse(_json_safe(snap), headers={"Cache-Control": "no-store"})
-
+    app.include_router(router)
     return registry
+
+
+def live_view(conn: HTTPConnection, state: State) -> LiveUi:
+    """The page's logic over the app's state and the tap's registry (made on first use)."""
+    view = getattr(conn.app.state, "ht_ui_view", None)
+    if view is None:
+        view = conn.app.state.ht_ui_view = LiveUi(state, conn.app.state.ht_ui)
+    return view
+
+
+def ui_guard(request: Request, state: State) -> None:
+    """The token (header) or the login cookie: the page's routes and the API document."""
+    ui_auth_check(state, request)
+
+
+LiveView = Annotated[LiveUi, Depends(live_view)]
+router = APIRouter(include_in_schema=False)
+
+
+def _asset(name: str) -> Response:
+    path = STATIC_DIR / name
+    if path.suffix not in _STATIC_TYPES or not path.is_file():
+        raise ApiError(404, "not_found", f"no asset {name!r}")
+    return Response(
+        path.read_bytes(),
+        media_type=_STATIC_TYPES[path.suffix],
+        headers={"Cache-Control": "no-cache"},
+    )
+
+
+@router.get("/ui")
+async def page(request: Request, state: State) -> Response:
+    try:
+        ui_auth_check(state, request)
+    except ApiError as exc:
+        if exc.status != 401:
+            raise
+        msg = "this server needs its token (HT_TOKEN)"
+        if request.cookies.get(COOKIE):
+            msg = "that token was not accepted"
+        return HTMLResponse(_LOGIN.format(message=msg), status_code=401)
+    return _asset("index.html")
+
+
+@router.get("/")
+async def root() -> Response:
+    return RedirectResponse("/ui", status_code=307)
+
+
+@router.get("/ui/login.css")
+async def login_css() -> Response:
+    return _asset("style.css")  # no data in it: the login page needs it before the token
+
+
+@router.post("/ui/login")
+async def login(request: Request, state: State) -> Response:
+    body = (await request.body())[:4096].decode("utf-8", errors="replace")
+    token = (urllib.parse.parse_qs(body).get("token") or [""])[0]
+    if not state.token_ok(token):
+        state.metrics.errors_total.labels(kind="unauthorized").inc()
+        return HTMLResponse(_LOGIN.format(message="that token was not accepted"), status_code=401)
+    resp = RedirectResponse("/ui", status_code=303)
+    # path "/": the API's own docs page (/docs, /openapi.json) accepts the cookie too
+    resp.set_cookie(COOKIE, token, httponly=True, samesite="strict", path="/")
+    return resp
+
+
+@router.get("/ui/static/{name}", dependencies=[Depends(ui_guard)])
+async def static(name: str) -> Response:
+    return _asset(name)
+
+
+@router.get("/ui/api/live", dependencies=[Depends(ui_guard)])
+async def live(ui: LiveView, session: str | None = None, frames: int = 1) -> JSONResponse:
+    snap = await ui.snapshot(session, with_frames=bool(frames))
+    return JSONResponse(_json_safe(snap), headers={"Cache-Control": "no-store"})
