@@ -696,20 +696,24 @@ class Pipeline:
                 task.close()
 
     def stage_tsne(self) -> None:
+        """`ht policy tsne` of the reference ("Ours") and of scratch (the same network with a
+        randomly initialised audio encoder), seed 0 of each task: pretrained vs scratch."""
         p = self.preset
+        which = [v for v in dict.fromkeys((self.reference, "scratch")) if v in self.variants]
         for task in self._mine(self.tasks):
-            png = self.out / "tsne" / f"{task}.png"
-            run = self.run_dir(RunItem(task, self.reference, p.seeds[0]))
-            if png.exists() or not (run / "training.json").exists():
-                continue
-            png.parent.mkdir(parents=True, exist_ok=True)
-            args = ["policy", "tsne", "--run", str(run), "--episodes",
-                    str(self.demos_dir(task, "tsne")), "--out", str(png),
-                    "--stride", str(p.tsne_stride)]  # fmt: skip
-            ok, wall, tail = self._ht(args, f"tsne-{task}")
-            self._timing("tsne", task, wall, ok, cpu_s=self._last_cpu_s)
-            if not ok:
-                self._fail("tsne", task, tail)
+            for variant in which:
+                png = self.out / "tsne" / f"{task}-{variant}.png"
+                run = self.run_dir(RunItem(task, variant, p.seeds[0]))
+                if png.exists() or not (run / "training.json").exists():
+                    continue
+                png.parent.mkdir(parents=True, exist_ok=True)
+                args = ["policy", "tsne", "--run", str(run), "--episodes",
+                        str(self.demos_dir(task, "tsne")), "--out", str(png),
+                        "--stride", str(p.tsne_stride)]  # fmt: skip
+                ok, wall, tail = self._ht(args, f"tsne-{task}-{variant}")
+                self._timing("tsne", f"{task}/{variant}", wall, ok, cpu_s=self._last_cpu_s)
+                if not ok:
+                    self._fail("tsne", f"{task}/{variant}", tail)
 
     STAGES = ("demos", "byola", "avid", "train", "export", "eval", "brackets", "tsne")
 

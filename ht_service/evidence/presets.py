@@ -219,9 +219,9 @@ PRESETS: dict[str, Preset] = {
         avid_epochs=10,
         avid_args=AVID_CPU_ARGS,
         seeds=(0, 1, 2, 3, 4),
-        rollouts_per_seed=3,
+        rollouts_per_seed=2,
         data_pcts=(50, 100),
-        ablation_rollouts_per_seed=6,
+        ablation_rollouts_per_seed=4,
     ),
     "paper": Preset(
         name="paper",

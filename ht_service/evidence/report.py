@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import shutil
 import time
 from collections import defaultdict
@@ -700,17 +701,37 @@ def _run_differences(plan: dict[str, Any]) -> list[str]:
     return out
 
 
+def _elapsed(rows: Iterable[dict[str, Any]]) -> float:
+    """Wall seconds covered by timing rows: rows with a start time (`started`) count as
+    intervals whose overlaps count once (shards running side by side), others add up."""
+    spans, total = [], 0.0
+    for t in rows:
+        if t.get("started") is not None:
+            spans.append((float(t["started"]), float(t["started"]) + float(t["wall_s"])))
+        else:
+            total += float(t["wall_s"])
+    end = -math.inf
+    for a, b in sorted(spans):
+        if b > end:
+            total += b - max(a, end)
+            end = b
+    return total
+
+
 def _timing_table(timings: list[dict[str, Any]], rollouts: list[dict[str, Any]]) -> list[list[Any]]:
     by_stage: dict[str, list[float]] = defaultdict(list)
     by_stage["eval"] = [float(r["wall_s"]) for r in rollouts if r.get("wall_s") is not None]
-    stage_total: dict[str, float] = {}
+    stage_rows: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for t in timings:
         if t.get("stage") == "stage":
-            stage_total[t["name"]] = stage_total.get(t["name"], 0.0) + float(t["wall_s"])
+            stage_rows[t["name"]].append(t)
         else:
             by_stage[t["stage"]].append(float(t["wall_s"]))
+    stage_total = {k: _elapsed(v) for k, v in stage_rows.items()}
     rows = []
-    for stage in ("demos", "byola", "train", "export", "serve_start", "eval", "brackets", "tsne"):
+    stages = ("demos", "play", "byola", "avid", "train", "export", "serve_start", "eval",
+              "brackets", "tsne")  # fmt: skip
+    for stage in stages:
         items = by_stage.get(stage, [])
         total = stage_total.get(stage)
         if not items and total is None:
@@ -989,9 +1010,12 @@ def write_report(
     pngs = sorted(tsne_dir.glob("*.png")) if tsne_dir.is_dir() else []
     if pngs:
         lines.append(
-            f"`ht policy tsne` on the `{ref}` model (seed {pre['seeds'][0]}) of each task, over "
-            f"expert episodes in both visual settings ({pre['tsne_episodes_per_setting']} each, "
-            f"every {pre['tsne_stride']}th step): one colour per setting, light to dark over time."
+            f"`ht policy tsne` on the `{ref}` model and on `scratch` (seed {pre['seeds'][0]}) of "
+            f"each task (figures named task-variant), over expert episodes in both visual "
+            f"settings ({pre['tsne_episodes_per_setting']} each, every {pre['tsne_stride']}th "
+            "step): one colour per setting, light to dark over time. Pretrained vs scratch: "
+            "the fused embedding of a policy whose audio encoder was pretrained against the "
+            "frames, beside the same network whose audio encoder started from random weights."
         )
         lines.append("")
         for png in pngs:
@@ -1011,7 +1035,7 @@ def write_report(
         )
     runs = [t for t in run["timings"] if t.get("stage") == "run"]
     if runs:
-        total = sum(float(t["wall_s"]) for t in runs)
+        total = _elapsed(runs)
         lines.append("")
         lines.append(
             f"End to end: {total / 60:.1f} min of `ht evidence run` in {len(runs)} "
