@@ -194,7 +194,9 @@ def test_presets_are_consistent():
     assert paper.model_config == "paper" and paper.render == (480, 640)
     assert paper.avid_config == "paper" and paper.avid_play_episodes > 0
     assert smoke.seeds == (0,) and smoke.duration_s is not None
-    assert set(PRESETS) == {"smoke", "compact", "cpu", "paper"}
+    assert set(PRESETS) == {"smoke", "compact", "cpu", "paper", "paper_probe"}
+    probe = get_preset("paper_probe")  # the paper preset's parts, at the smallest counts
+    assert (probe.model_config, probe.avid_config, probe.render) == ("paper", "paper", paper.render)
     for p in PRESETS.values():
         assert p.primary == ("avid_id", "vision_only", "test")  # fixed before any run
     with pytest.raises(ValueError, match="preset must be one of"):

@@ -9,7 +9,9 @@
   training seeds and few rollouts per seed (the seed is where the variance lives), in-domain
   AVID pretraining, the audio controls; its time on 2 cores is in docs/evidence.md.
 - ``paper``: the paper-size network and recipe (100 epochs, patience 15, batch 64, BYOL-A 100
-  epochs at batch 1024), 480 x 640 renders, 60 rollouts per cell: for a GPU machine.
+  epochs at batch 1024), 480 x 640 renders, 5 seeds x 20 rollouts per cell: for a GPU machine.
+- ``paper_probe``: the paper preset's parts at the smallest counts, to time them on a machine
+  before the full run (``ht evidence estimate OUT --preset paper``).
 """
 
 from __future__ import annotations
@@ -236,6 +238,31 @@ PRESETS: dict[str, Preset] = {
         ablation_rollouts_per_seed=20,
         tsne_episodes_per_setting=8,
         tsne_stride=2,
+        threads=4,
+    ),
+    # The paper preset's parts at the smallest counts, for timing them on a machine (a GPU
+    # machine: scripts/gpu-evidence.sh) before committing to the full run: `ht evidence
+    # estimate OUT --preset paper` extrapolates from it. Not evidence.
+    "paper_probe": Preset(
+        name="paper_probe",
+        demos={"spatula": 2, "spoon": 2, "zipper": 2},
+        render=(480, 640),
+        model_config="paper",
+        epochs=1,
+        byola_epochs=1,
+        byola_batch_size=64,
+        avid_config="paper",
+        avid_epochs=1,
+        avid_play_episodes=2,
+        seeds=(0,),
+        rollouts_per_seed=1,
+        duration_s=4.0,
+        data_pcts=(50, 100),
+        ablation_tasks=("spatula",),
+        ablation_rollouts_per_seed=1,
+        latencies_ms=(0, 100),
+        tsne_episodes_per_setting=1,
+        tsne_stride=6,
         threads=4,
     ),
 }
