@@ -279,7 +279,11 @@ class Hello(_Message):
     h: int | None = Field(default=None, description="actions run per chunk; 1..H (the horizon)")
     robot_id: str | None = Field(default=None, max_length=MAX_ID_CHARS)
     mic_latency_s: float | None = Field(default=None, ge=0.0, le=MAX_MIC_LATENCY_S)
-    token: str | None = Field(default=None, description="the bearer token, when no header")
+    token: Any = Field(
+        default=None,
+        description="the bearer token, when no header carries it (a string; ignored when the "
+        "server has no token)",
+    )
 
     @field_validator("protocol", mode="before")
     @classmethod
