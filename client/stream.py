@@ -44,15 +44,8 @@ from pydantic import ValidationError
 from client import contract
 from client.contract import (
     AFFINITY_HEADER,
-    AUDIO_DTYPES,
     FATAL_CLOSE_CODES,
-    MAX_AUDIO_RATE_HZ,
-    MAX_CAMERA_RATE_HZ,
-    MAX_CHANNELS,
     MAX_MESSAGE_BYTES,
-    MAX_MIC_LATENCY_S,
-    MIN_AUDIO_RATE_HZ,
-    MIN_CHANNELS,
     PROTOCOL_VERSION,
     REPLICA_HEADER,
 )
@@ -171,29 +164,26 @@ class StreamClient:
     ) -> None:
         if not url.startswith(("ws://", "wss://")):
             raise ValueError(f"url must start with ws:// or wss://, got {url!r}")
-        if audio_dtype not in AUDIO_DTYPES:
-            raise ValueError(f"audio_dtype must be one of {AUDIO_DTYPES}, got {audio_dtype!r}")
-        if not MIN_CHANNELS <= int(audio_channels) <= MAX_CHANNELS:
-            raise ValueError(
-                f"audio_channels must be {MIN_CHANNELS}..{MAX_CHANNELS}, got {audio_channels}"
+        # the hello this client will send, checked with the contract the server checks it with
+        try:
+            contract.Hello.model_validate(
+                {
+                    "type": "hello",
+                    "protocol": PROTOCOL_VERSION,
+                    "audio_channels": int(audio_channels),
+                    "audio_rate_hz": int(audio_rate_hz),
+                    "audio_dtype": audio_dtype,
+                    "camera_rate_hz": float(camera_rate_hz),
+                    "mic_latency_s": float(mic_latency_s),
+                    "channel_mask": None
+                    if channel_mask is None
+                    else [bool(m) for m in channel_mask],
+                    "robot_id": robot_id,
+                }
             )
-        if not MIN_AUDIO_RATE_HZ <= int(audio_rate_hz) <= MAX_AUDIO_RATE_HZ:
-            raise ValueError(
-                f"audio_rate_hz must be {MIN_AUDIO_RATE_HZ}..{MAX_AUDIO_RATE_HZ}, "
-                f"got {audio_rate_hz}"
-            )
-        if not 0 < float(camera_rate_hz) <= MAX_CAMERA_RATE_HZ:
-            raise ValueError(
-                f"camera_rate_hz must be in (0, {MAX_CAMERA_RATE_HZ}], got {camera_rate_hz}"
-            )
-        if not 0.0 <= float(mic_latency_s) <= MAX_MIC_LATENCY_S:
-            raise ValueError(
-                f"mic_latency_s must be in 0..{MAX_MIC_LATENCY_S} s, got {mic_latency_s}"
-            )
-        if channel_mask is not None and len(channel_mask) != int(audio_channels):
-            raise ValueError(
-                f"channel_mask must have {audio_channels} entries, got {len(channel_mask)}"
-            )
+        except ValidationError as exc:
+            p = contract.problem(exc, contract.Hello)
+            raise ValueError(f"{p.field} {p.message}") from None
         if not 0 < backoff_initial_s <= backoff_max_s:
             raise ValueError(
                 f"need 0 < backoff_initial_s <= backoff_max_s, got {backoff_initial_s}, "
