@@ -1,7 +1,7 @@
 """Admission control against a real server (docs/serving.md, *Capacity and admission*).
 
 Starts ``python -m ht_service.server`` on a bundle (default: the paper-size model with random
-weights, exported once into ``--cache`` by ht_service/bench/serve.py, the serving
+weights, exported once into ``--cache`` by ht_service/bench/serve_common.py, the serving
 bench's; with ``--precision int8`` its int8 copy), then runs ``--robots`` robots that each
 stream 30 Hz frames and audio and ask for a chunk every ``--h`` steps (the bench's session),
 started ``--stagger`` seconds apart, with admission on: how many the server admits, and whether
@@ -44,7 +44,7 @@ def _run(
     import httpx
     import websockets
 
-    from ht_service.bench.serve import BUDGET_MS, _pct, _session, start_server
+    from ht_service.bench.serve_common import BUDGET_MS, pct, robot_session, start_server
     from ht_service.episodes import EpisodeReader
     from ht_service.evidence.server import free_port
 
@@ -72,7 +72,7 @@ def _run(
             info: dict = {}
             row: dict[str, Any] = {"robot": k}
             try:
-                await _session(url, reader, duration, lat, info, "request", h)
+                await robot_session(url, reader, duration, lat, info, "request", h)
                 row["admitted"] = True
             except websockets.ConnectionClosed as exc:
                 code = exc.rcvd.code if exc.rcvd else None
@@ -83,11 +83,11 @@ def _run(
                 row.update(
                     chunks=len(lat),
                     chunks_expected=expected,
-                    p50_ms=round(_pct(lat, 50), 1),
-                    p99_ms=round(_pct(lat, 99), 1),
-                    p99_fraction_of_budget=round(_pct(lat, 99) / BUDGET_MS, 2),
+                    p50_ms=round(pct(lat, 50), 1),
+                    p99_ms=round(pct(lat, 99), 1),
+                    p99_fraction_of_budget=round(pct(lat, 99) / BUDGET_MS, 2),
                     errors=info.get("errors", 0),
-                    served=_pct(lat, 99) <= BUDGET_MS and len(lat) >= 0.95 * expected,
+                    served=pct(lat, 99) <= BUDGET_MS and len(lat) >= 0.95 * expected,
                 )
             results.append(row)
 
@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "ht-bench-serve"))
     args = parser.parse_args(argv)
 
-    from ht_service.bench.serve import build_paper_bundle, int8_bundle
+    from ht_service.bench.serve_common import build_paper_bundle, int8_bundle
     from ht_service.synthetic import write_synthetic_dataset
 
     cache = Path(args.cache)
