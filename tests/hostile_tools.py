@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from ht_service.evidence.server import free_port
+
 TOKEN = "hostile-test-token"
 
 
@@ -203,12 +205,6 @@ def hello(**kw: Any) -> dict[str, Any]:
 # -- a server process ---------------------------------------------------------------------------
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class ServerProcess:
     """``python -m ht_service.server`` on 127.0.0.1 (default bundle unless HT_BUNDLE is set),
     its log in a file, its memory readable from /proc."""
@@ -229,7 +225,7 @@ class ServerProcess:
         self.url = f"http://127.0.0.1:{self.port}"
 
     def wait_ready(self, token: str | None, timeout_s: float = 60.0) -> None:
-        from ht_service.server.testing import wait_ready
+        from server_helpers import wait_ready
 
         deadline = time.monotonic() + timeout_s
         while True:

@@ -3,21 +3,15 @@ and restart it on the same port (the client's and the simulator's closed-loop te
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from pathlib import Path
 
 import pytest
 
+from ht_service.evidence.server import free_port as free_port  # the tests' one
+
 DEFAULT_BUNDLE = Path(__file__).resolve().parents[1] / "ht_service/data/default_bundle"
-
-
-def free_port() -> int:
-    """A loopback port that was free a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def default_or_tiny_bundle(tmp_path_factory, seed: int) -> Path | None:
@@ -25,7 +19,7 @@ def default_or_tiny_bundle(tmp_path_factory, seed: int) -> Path | None:
     if (DEFAULT_BUNDLE / "manifest.json").exists():
         return None
     pytest.importorskip("torch", reason="building a test bundle needs torch")
-    from ht_service.server.testing import make_tiny_bundle
+    from server_helpers import make_tiny_bundle
 
     return make_tiny_bundle(tmp_path_factory.mktemp("b") / "bundle", seed=seed)[3]
 
@@ -40,10 +34,10 @@ class Uvicorn:
 
     def start(self) -> Uvicorn:
         import uvicorn
+        from server_helpers import wait_ready
 
         from ht_service.server.app import create_app
         from ht_service.server.settings import Settings
-        from ht_service.server.testing import wait_ready
 
         app = create_app(Settings(bundle=self.bundle, token=self.token))
         config = uvicorn.Config(

@@ -17,6 +17,7 @@ from dataclasses import replace
 import httpx
 import numpy as np
 import pytest
+from server_helpers import serve_in_thread, wait_ready
 
 from ht_service import wire
 from ht_service.bundle import DEFAULT_BUNDLE_DIR
@@ -33,7 +34,6 @@ from ht_service.server.capacity import (
 )
 from ht_service.server.session import Hello, StreamSession
 from ht_service.server.settings import Settings
-from ht_service.server.testing import serve_in_thread, wait_ready
 from ht_service.synthetic import write_synthetic_dataset
 
 RATE = 32000

@@ -16,6 +16,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from server_helpers import serve_in_thread, wait_ready
 
 from ht_service import wire
 from ht_service.bundle import DEFAULT_BUNDLE_DIR
@@ -25,7 +26,6 @@ from ht_service.runtime import BundlePolicy
 from ht_service.server.app import create_app
 from ht_service.server.session import Hello, StreamSession
 from ht_service.server.settings import Settings
-from ht_service.server.testing import serve_in_thread, wait_ready
 from ht_service.synthetic import write_synthetic_dataset
 
 websockets = pytest.importorskip("websockets")

@@ -14,11 +14,12 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from server_helpers import make_tiny_bundle  # noqa: E402
+
 from ht_service import bundle as bundle_mod  # noqa: E402
 from ht_service import export as export_mod  # noqa: E402
 from ht_service.cli import main as ht_main  # noqa: E402
 from ht_service.policy import ModelConfig, Normalization, PolicyNet  # noqa: E402
-from ht_service.server.testing import make_tiny_bundle  # noqa: E402
 from ht_service.synthetic import write_synthetic_dataset  # noqa: E402
 
 

@@ -104,8 +104,9 @@ def test_ht_device_setting() -> None:
 
 @pytest.mark.skipif(not NO_CUDA, reason="this onnxruntime has CUDA: nothing is missing")
 def test_server_on_a_missing_cuda_provider_says_so_in_readyz() -> None:
+    from server_helpers import serve_in_thread
+
     from ht_service.server.app import create_app
-    from ht_service.server.testing import serve_in_thread
 
     app = create_app(Settings(device="cuda", keep_warm="off"))
     with serve_in_thread(app) as url:

@@ -32,12 +32,12 @@ from hostile_tools import (
     rgb_jpeg,
     ws_frame,
 )
+from server_helpers import serve_in_thread, wait_ready
 
 from ht_service import wire
 from ht_service.bundle import DEFAULT_BUNDLE_DIR
 from ht_service.server.app import create_app
 from ht_service.server.settings import Settings
-from ht_service.server.testing import serve_in_thread, wait_ready
 
 pytestmark = pytest.mark.skipif(
     not (DEFAULT_BUNDLE_DIR / "manifest.json").is_file(), reason="default bundle not built"

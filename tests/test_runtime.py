@@ -91,7 +91,8 @@ torch = pytest.importorskip("torch")
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory: pytest.TempPathFactory):
-    from ht_service.server.testing import make_tiny_bundle
+    from server_helpers import make_tiny_bundle
+
     from ht_service.synthetic import write_synthetic_dataset
 
     eps = write_synthetic_dataset(tmp_path_factory.mktemp("eps"), 1, seed=5, audio_dtype="uint16")

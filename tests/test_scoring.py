@@ -15,6 +15,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from server_helpers import make_tiny_bundle, serve_in_thread, wait_ready  # noqa: E402
+
 from ht_service.cli import main as ht_main  # noqa: E402
 from ht_service.episodes import EpisodeReader  # noqa: E402
 from ht_service.frontend import FrontendConfig, spectrogram  # noqa: E402
@@ -23,7 +25,6 @@ from ht_service.runtime import BundlePolicy, frame_indices  # noqa: E402
 from ht_service.scoring import score_episodes  # noqa: E402
 from ht_service.server.app import create_app  # noqa: E402
 from ht_service.server.settings import Settings  # noqa: E402
-from ht_service.server.testing import make_tiny_bundle, serve_in_thread, wait_ready  # noqa: E402
 from ht_service.synthetic import write_synthetic_dataset  # noqa: E402
 
 STRIDE = 4

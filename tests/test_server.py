@@ -22,6 +22,12 @@ websockets = pytest.importorskip("websockets")
 
 from hostile_tools import hello  # noqa: E402
 from live_service import free_port  # noqa: E402
+from server_helpers import (  # noqa: E402
+    episode_messages,
+    make_tiny_bundle,
+    serve_in_thread,
+    wait_ready,
+)
 
 from ht_service import wire  # noqa: E402
 from ht_service.episodes import EpisodeReader  # noqa: E402
@@ -30,12 +36,6 @@ from ht_service.imaging import ImageSpec, preprocess  # noqa: E402
 from ht_service.runtime import select_frame_indices  # noqa: E402
 from ht_service.server.app import create_app  # noqa: E402
 from ht_service.server.settings import Settings  # noqa: E402
-from ht_service.server.testing import (  # noqa: E402
-    episode_messages,
-    make_tiny_bundle,
-    serve_in_thread,
-    wait_ready,
-)
 from ht_service.synthetic import write_synthetic_dataset  # noqa: E402
 
 TOKEN = "s3cret-token-for-tests"

@@ -50,7 +50,7 @@ class _Server:
              "--port", str(self.port), "--log-level", "warning"],
             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
-        from ht_service.server.testing import wait_ready
+        from server_helpers import wait_ready
 
         wait_ready(f"http://127.0.0.1:{self.port}", timeout_s=90)
 

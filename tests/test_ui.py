@@ -35,10 +35,10 @@ def episode(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
     from fastapi import Depends
+    from server_helpers import serve_in_thread, wait_ready
 
     from ht_service.server.app import create_app
     from ht_service.server.settings import Settings
-    from ht_service.server.testing import serve_in_thread, wait_ready
     from ht_service.server.ui import install_ui
 
     bundle = default_or_tiny_bundle(tmp_path_factory, seed=3)
@@ -194,12 +194,12 @@ def test_live_endpoint_shows_what_a_session_hears_sees_and_does(service, episode
 
 def test_a_refused_session_is_listed_with_its_reason(tmp_path_factory, episode) -> None:
     from fastapi import Depends
+    from server_helpers import serve_in_thread, wait_ready
     from websockets.sync.client import connect
 
     from ht_service import wire
     from ht_service.server.app import create_app
     from ht_service.server.settings import Settings
-    from ht_service.server.testing import serve_in_thread, wait_ready
     from ht_service.server.ui import install_ui
 
     bundle = default_or_tiny_bundle(tmp_path_factory, seed=3)
@@ -233,10 +233,10 @@ def test_a_refused_session_is_listed_with_its_reason(tmp_path_factory, episode) 
 
 def test_without_a_token_the_page_answers_loopback_clients(tmp_path_factory) -> None:
     from fastapi import Depends
+    from server_helpers import serve_in_thread, wait_ready
 
     from ht_service.server.app import create_app
     from ht_service.server.settings import Settings
-    from ht_service.server.testing import serve_in_thread, wait_ready
     from ht_service.server.ui import install_ui
 
     app = create_app(Settings(bundle=default_or_tiny_bundle(tmp_path_factory, seed=3)))

@@ -1,4 +1,6 @@
-"""Helpers for tests (ours and the client's): a real uvicorn server on 127.0.0.1 in a thread.
+"""Test helpers: a real uvicorn server on 127.0.0.1 in a thread, polling /readyz, a tiny bundle
+of the project's real network (needs torch: so it lives here, not in the serving package, which
+never imports torch) and the messages a robot streams for an episode file.
 
 with serve_in_thread(create_app(Settings(bundle=path))) as base_url:
     httpx.get(base_url + "/healthz")
