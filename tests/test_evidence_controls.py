@@ -77,3 +77,34 @@ def test_rollout_names_the_bad_audio_condition():
         rollout(None, 0, "train", "http://127.0.0.1:1", audio="reversed")
     with pytest.raises(ValueError, match="needs donor episodes"):
         rollout(None, 0, "train", "http://127.0.0.1:1", audio="shuffled", donors=[])
+
+
+class _Reached(Exception):
+    pass
+
+
+class _TaskBeforeReset:
+    """A task as `rollout` gets it: reset not yet called, so no sensors exist."""
+
+    name = "spoon"
+    sensors = None
+
+    def __init__(self) -> None:
+        self.audio_model = AudioModel()
+        self.seen_scale = None
+
+    def reset(self, seed: int, setting: str) -> None:
+        self.seen_scale = self.audio_model.contact_scale
+        raise _Reached
+
+
+def test_controls_are_set_up_before_the_episode_resets_and_undone_after(tmp_path):
+    _write_donor(tmp_path / "spoon_train_00001.h5", 100)
+    task = _TaskBeforeReset()
+    with pytest.raises(_Reached):  # the donor was opened from the task's audio model
+        rollout(task, 7, "train", "http://127.0.0.1:1", audio="shuffled",
+                donors=[tmp_path / "spoon_train_00001.h5"])  # fmt: skip
+    assert task.seen_scale == 1.0
+    with pytest.raises(_Reached):
+        rollout(task, 7, "train", "http://127.0.0.1:1", audio="no_contact")
+    assert task.seen_scale == 0.0 and task.audio_model.contact_scale == 1.0  # restored

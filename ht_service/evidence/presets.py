@@ -224,6 +224,7 @@ PRESETS: dict[str, Preset] = {
         rollouts_per_seed=2,
         data_pcts=(50, 100),
         ablation_rollouts_per_seed=4,
+        threads=1,  # one core per process: scripts/evidence-cpu.sh runs two shards
     ),
     "paper": Preset(
         name="paper",

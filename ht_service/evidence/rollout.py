@@ -137,8 +137,10 @@ def rollout(
         if not donors:
             raise ValueError("the shuffled-audio control needs donor episodes (none given)")
         donor = Path(donors[int(seed) % len(donors)])
-        sens = task.sensors
-        extra["transform_packet"] = DonorAudio(donor, sens.audio_channels, sens.audio_dtype)
+        from client.sim.arm import SimSensors  # the simulator's capture format
+
+        channels, dtype = int(task.audio_model.channels), SimSensors.audio_dtype
+        extra["transform_packet"] = DonorAudio(donor, channels, dtype)
     base_model = task.audio_model
     if audio == "no_contact":
         task.audio_model = dataclasses.replace(base_model, contact_scale=0.0)
