@@ -1,4 +1,4 @@
-"""The evidence pipeline (issue 6): interval maths with published values, the plan (which
+"""The evidence pipeline: interval maths with published values, the plan (which
 rollouts a preset runs, shared across variants and ablations), the report generated from
 recorded per-rollout data, the simulated-latency wrapper, and a real uvicorn server started the
 way the pipeline starts one. The full smoke run is not a test (minutes); docs/evidence.md."""

@@ -1,4 +1,4 @@
-"""The evidence run's audio controls (issue 14): contact-free synthesis keeps everything but the
+"""The evidence run's audio controls: contact-free synthesis keeps everything but the
 contact, and the shuffled control streams another recorded episode's audio, sample for sample,
 on the rollout's own clock. (No MuJoCo here: the closed loop is exercised by the smoke run.)"""
 

@@ -1,4 +1,4 @@
-"""Property-based hostile traffic against a live server process (issue 12, item 6).
+"""Property-based hostile traffic against a live server process.
 
 Hypothesis generates WebSocket sessions (a hello, then a handful of messages: fuzzed protocol
 maps, arbitrary msgpack, arrays of any dtype and shape, hostile images, text and invalid UTF-8

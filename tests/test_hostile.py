@@ -1,5 +1,5 @@
-"""Hostile input and overload (issue 12): every case the issue lists, through a live server on
-127.0.0.1, plus a test per close code and HTTP status the docs list.
+"""Hostile input and overload: every case of docs/serving.md's hostile-input list, through a
+live server on 127.0.0.1, plus a test per close code and HTTP status the docs list.
 
 The server is the committed default bundle (no torch needed) in a thread; the deadlines are
 shortened so the timeouts can be observed in a second or two.

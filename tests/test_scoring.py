@@ -180,7 +180,7 @@ def test_no_data_root_means_uploads_only(data) -> None:
 
 
 def test_forged_episodes_fail_alone_without_reading_what_they_declare(data, tmp_path):
-    """Issue 12: an episode declaring 2**28 audio rows it does not store, a NaN time, a 50000 x 1
+    """An episode declaring 2**28 audio rows it does not store, a NaN time, a 50000 x 1
     PNG frame, a string dataset: each is ``ok: false`` with a message naming the dataset or the
     limit (never the server's path, never an object repr), and costs no memory."""
     import resource

@@ -69,7 +69,7 @@ class AudioModel:
     hum_slope_hz: float = 60.0
     hum_max: float = 0.02
     noise_std: float = 0.0025
-    # ---- realism (issue 13). `for_episode` draws the per-episode values from the seed; with
+    # ---- realism. `for_episode` draws the per-episode values from the seed; with
     # randomize=False it returns the model unchanged (the clean model of the fields above).
     randomize: bool = True
     gain_spread: float = 0.3  # channel gains x U(1 - s, 1 + s)

@@ -1,4 +1,4 @@
-"""The evidence pipeline (issue 6): the paper's comparison reproduced in simulation through the
+"""The evidence pipeline: the paper's comparison reproduced in simulation through the
 real service, from one command.
 
     ht evidence run --preset smoke|compact|paper --out DIR
