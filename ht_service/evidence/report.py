@@ -27,6 +27,7 @@ from ht_service.evidence.analysis import (
     secondary_contrasts,
 )
 from ht_service.evidence.pipeline import BRACKETS, FAILURES, ROLLOUTS, TIMINGS, read_jsonl
+from ht_service.evidence.plots import plot_ablations, plot_main
 from ht_service.evidence.stats import holm as holm_adjust
 from ht_service.evidence.stats import mean_std, paired_difference, seed_spread, wilson_interval
 
@@ -214,97 +215,10 @@ def _fmt_diff(d: dict[str, Any], holm: bool = True) -> str:
     return out + (f", p = {d['p']:.3f}" + (f" (Holm {d['p_holm']:.3f})" if holm else ""))
 
 
-def _fmt_seed(c: Cell) -> str:
-    if c["seeds"] < 2:
-        return f"{_pct(c['seed_mean'])} (1 seed)"
-    return f"{_pct(c['seed_mean'])} ± {_pct(c['seed_std'])}"
-
-
 def _md_table(header: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(str(x) for x in row) + " |" for row in rows]
     return "\n".join(lines)
-
-
-# -- plots ---------------------------------------------------------------------------------------
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _plot_main(cells: dict[tuple, Cell], tasks, settings, variants, path: Path, what: str) -> None:
-    plt = _plt()
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4.8 * len(tasks), 3.8), squeeze=False)
-    width = 0.8 / max(1, len(variants))
-    for ax, task in zip(axes[0], tasks, strict=True):
-        for j, v in enumerate(variants):
-            xs, ys, err_lo, err_hi, dots = [], [], [], [], []
-            for i, st in enumerate(settings):
-                c = cells.get((task, st, v))
-                if c is None:
-                    continue
-                x = i + (j - (len(variants) - 1) / 2) * width
-                xs.append(x)
-                if what == "success":
-                    y = 100 * c["success_rate"]
-                    err_lo.append(y - 100 * c["ci95"][0])
-                    err_hi.append(100 * c["ci95"][1] - y)
-                    dots += [(x, 100 * p) for p in c["per_seed"].values()]
-                else:
-                    y = c["reward_seed_mean"]
-                    err_lo.append(c["reward_seed_std"])
-                    err_hi.append(c["reward_seed_std"])
-                ys.append(y)
-            if xs:
-                ax.bar(xs, ys, width * 0.9, label=v, yerr=[err_lo, err_hi], capsize=3)
-            if dots:
-                ax.scatter(*zip(*dots, strict=True), s=10, color="k", zorder=3)
-        ax.set_xticks(range(len(settings)), [f"{s} visuals" for s in settings])
-        ax.set_title(task)
-        if what == "success":
-            ax.set_ylim(0, 105)
-            ax.set_ylabel("success % (95 % Wilson CI; dots: seeds)")
-        else:
-            ax.set_ylim(0, 1.05)
-            ax.set_ylabel("mean reward (± std over seeds)")
-    axes[0][0].legend(fontsize=8, loc="upper left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def _plot_ablations(grid: list[list[tuple[str, list[tuple[str, Cell]]]]], path: Path) -> None:
-    """One row of panels per task, one panel per ablation."""
-    plt = _plt()
-    ncols = max(len(row) for row in grid)
-    fig, axes = plt.subplots(
-        len(grid), ncols, figsize=(3.6 * ncols, 3.2 * len(grid)), squeeze=False
-    )
-    for ax in axes.flat:
-        ax.set_visible(False)
-    for r, row in enumerate(grid):
-        axes[r][0].set_ylabel("success % (95 % Wilson CI)")
-        for c, panel in enumerate(row):
-            _ablation_panel(axes[r][c], *panel)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def _ablation_panel(ax: Any, title: str, rows: list[tuple[str, Cell]]) -> None:
-    ax.set_visible(True)
-    labels = [lab for lab, _ in rows]
-    ys = [100 * c["success_rate"] for _, c in rows]
-    lo = [y - 100 * c["ci95"][0] for y, (_, c) in zip(ys, rows, strict=True)]
-    hi = [100 * c["ci95"][1] - y for y, (_, c) in zip(ys, rows, strict=True)]
-    ax.bar(range(len(rows)), ys, 0.6, yerr=[lo, hi], capsize=3, color="tab:blue")
-    ax.set_xticks(range(len(rows)), labels, fontsize=8)
-    ax.set_ylim(0, 105)
-    ax.set_title(title, fontsize=9)
 
 
 # -- sections ------------------------------------------------------------------------------------
@@ -858,8 +772,8 @@ def write_report(
     lines.append(_md_table(header, rows))
     lines.append("")
     if main_cells:
-        _plot_main(main_cells, tasks, settings, variants, assets / "success.png", "success")
-        _plot_main(main_cells, tasks, settings, variants, assets / "reward.png", "reward")
+        plot_main(hcells, tasks, settings, variants, assets / "success.png", "success")
+        plot_main(main_cells, tasks, settings, variants, assets / "reward.png", "reward")
         lines += [f"![success]({rel}/success.png)", "", f"![reward]({rel}/reward.png)", ""]
 
     lines += _pretraining_section(run, assets, summary)
@@ -1001,7 +915,7 @@ def write_report(
         ]
         lines += _latency_section(run, task, lat_rs, ref)
     if grid:
-        _plot_ablations(grid, assets / "ablations.png")
+        plot_ablations(grid, assets / "ablations.png")
         lines += [f"![ablations]({rel}/ablations.png)", ""]
 
     lines.append("## t-SNE of the fused embeddings")
