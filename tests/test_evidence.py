@@ -575,3 +575,16 @@ def test_estimate_scales_training_start_up_by_the_steps_a_run_loaded(tmp_path):
     per_run = [(1 - VAL_FRACTION) * d * 300 for d in (4, 4, 4, 4, 2, 6)]
     want = sum(1.0 + 0.002 * s + 2 * 0.01 * s / 10 for s in per_run)
     assert est["stages_s"]["train"] == pytest.approx(want, abs=0.1)
+
+
+def test_a_variant_subset_trains_only_those_and_keeps_the_plan(tmp_path):
+    pre = _small_preset()
+    full = Pipeline(pre, tmp_path / "o", log=lambda _: None)
+    some = Pipeline(pre, tmp_path / "o", only_variants=["scratch", "vision_only"],
+                    log=lambda _: None)  # fmt: skip
+    assert some.plan()["n_models"] == full.plan()["n_models"]  # the plan is the whole run
+    mine = some._mine(full.run_items())
+    assert mine and {i.variant for i in mine} == {"scratch", "vision_only"}
+    assert some._mine(["spatula", "spoon"]) == ["spatula", "spoon"]  # tasks are not filtered
+    with pytest.raises(ValueError, match="variants must be a subset"):
+        Pipeline(pre, tmp_path / "o", only_variants=["avid"], log=lambda _: None)

@@ -48,6 +48,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--replan", action="store_true", help="accept an OUT folder made with another plan"
     )
     r.add_argument(
+        "--variants",
+        help="comma-separated subset of the plan's variants to train, export and evaluate "
+        "(the plan keeps them all)",
+    )
+    r.add_argument(
         "--shard",
         default="0/1",
         help="i/n: do every n-th item of each stage from the i-th, so n processes share one OUT "
@@ -128,9 +133,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
         i, _, n = args.shard.partition("/")
         if not (i.isdigit() and n.isdigit()):
             raise ValueError(f"--shard must be i/n (e.g. 0/2), got {args.shard!r}")
+        only = [v.strip() for v in args.variants.split(",") if v.strip()] if args.variants else None
         pipe = Pipeline(
-            preset, args.out, encoders=args.encoders, tasks=tasks, shard=(int(i), int(n))
-        )
+            preset, args.out, encoders=args.encoders, tasks=tasks, shard=(int(i), int(n)),
+            only_variants=only,
+        )  # fmt: skip
     except (ValueError, FileNotFoundError) as exc:
         print(f"ht evidence run: {exc}", file=sys.stderr)
         return 2

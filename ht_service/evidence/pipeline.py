@@ -165,6 +165,7 @@ class Pipeline:
         tasks: Iterable[str] | None = None,
         log: Callable[[str], None] | None = None,
         shard: tuple[int, int] = (0, 1),
+        only_variants: Iterable[str] | None = None,
     ) -> None:
         i, n = (int(x) for x in shard)
         if not (n >= 1 and 0 <= i < n):
@@ -199,6 +200,13 @@ class Pipeline:
             (v for v in ("avid", "avid_id", "scratch") if v in self.variants), "vision_only"
         )
         self.mlp_variant = {"avid": "mlp_fusion", "avid_id": "mlp_id"}.get(self.reference)
+        # train / export / eval only these (the plan keeps every variant): lets the variants
+        # that need no pretraining start while the pretraining of the others still runs
+        self.only_variants = None if only_variants is None else tuple(only_variants)
+        if self.only_variants is not None:
+            bad = [v for v in self.only_variants if v not in self.variants]
+            if bad or not self.only_variants:
+                raise ValueError(f"variants must be a subset of {self.variants}, got {bad}")
         self._last_cpu_s: float | None = None
         self.step_stride = 1
         if preset.train_step_stride > 1:
@@ -213,8 +221,16 @@ class Pipeline:
 
     def _mine(self, items: Iterable[Any]) -> list[Any]:
         """This process's share of a stage's items (`--shard i/n`: every n-th from the i-th),
-        so n processes on one OUT folder split a stage between them."""
+        so n processes on one OUT folder split a stage between them; with `only_variants`,
+        only the items of those variants."""
         i, n = self.shard
+        keep = self.only_variants
+
+        def variant(x: Any) -> str | None:
+            x = x[0] if isinstance(x, tuple) else x
+            return getattr(x, "variant", None)
+
+        items = [x for x in items if keep is None or variant(x) in (None, *keep)]
         return [x for k, x in enumerate(items) if k % n == i]
 
     # -- the plan ------------------------------------------------------------------------------
