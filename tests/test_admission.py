@@ -95,6 +95,14 @@ def _admit_until_refused(cap: Capacity, demand, prefix: str, limit: int = 500) -
     raise AssertionError(f"more than {limit} sessions admitted")
 
 
+def _workers_for(costs, n: int) -> int:
+    """Workers whose budget holds about `n` default sessions without batching or frame skip at
+    these measured costs: the counts below then do not hinge on how loaded this machine was
+    when the costs were measured (a slow machine measures dearer calls)."""
+    probe = Capacity(1, costs, 30.0, 30.0, 2, frame_skip=False)
+    return max(1, math.ceil(n * probe.cost(probe.demand(30.0, 2), 1.0) / UTILISATION))
+
+
 def _fits(cap: Capacity, demand, rows: float) -> int:
     """The largest n with n sessions' cost at ``rows`` rows a call within the budget."""
     return max(1, math.floor(cap.budget / cap.cost(demand, rows) + 1e-9))
@@ -139,8 +147,9 @@ def test_frame_skip_admits_more_sessions_as_the_sessions_encode_fewer_frames(
     predicted = encoded_fraction(policy.frame_offsets, 30.0, 30.0, 30.0, 3)
     assert all(predicted - 0.02 <= m <= predicted + 0.06 for m in measured), (measured, predicted)
 
-    off = Capacity(1, costs, 30.0, 30.0, 2, frame_skip=False)
-    on = Capacity(1, costs, 30.0, 30.0, 2, frame_skip=True)
+    workers = _workers_for(costs, 6)
+    off = Capacity(workers, costs, 30.0, 30.0, 2, frame_skip=False)
+    on = Capacity(workers, costs, 30.0, 30.0, 2, frame_skip=True)
     d_off, d_on = off.demand(30.0, 3), on.demand(30.0, 3)
     assert d_off.encoded_fraction == 1.0 and d_on.encoded_fraction == pytest.approx(predicted)
     n_off = _admit_until_refused(off, d_off, "off")
@@ -157,7 +166,7 @@ def test_frame_skip_admits_more_sessions_as_the_sessions_encode_fewer_frames(
 
 
 def test_a_sessions_own_count_raises_its_demand_never_lowers_it(policy, costs, reader) -> None:
-    cap = Capacity(1, costs, 30.0, 30.0, 2, frame_skip=True)
+    cap = Capacity(_workers_for(costs, 6), costs, 30.0, 30.0, 2, frame_skip=True)
     predicted = cap.demand(30.0, 3)
     # a session that encodes every frame (here: frame skipping off in the session, as a robot
     # with an irregular request cadence makes it) costs what it encodes, not the prediction
@@ -192,8 +201,10 @@ def test_batching_costs_sessions_at_the_rows_their_calls_held(policy, costs, rea
     for s in sessions:
         assert s.vision_calls > 0 and s.vision_call_rows == 4 * s.vision_calls
         assert s.audio_calls > 0 and s.audio_call_rows == 4 * s.audio_calls
-    on = Capacity(1, costs, 30.0, 30.0, 2, frame_skip=True)
-    off = Capacity(1, measure_costs(policy, reps=3), 30.0, 30.0, 2, frame_skip=True)
+    one_row = measure_costs(policy, reps=3)
+    workers = _workers_for(one_row, 6)  # room for the 4 lockstep sessions and more
+    on = Capacity(workers, costs, 30.0, 30.0, 2, frame_skip=True)
+    off = Capacity(workers, one_row, 30.0, 30.0, 2, frame_skip=True)
     d = on.demand(30.0, 2)
     for i, s in enumerate(sessions):
         for cap in (on, off):

@@ -224,7 +224,8 @@ class ServiceState:
             frame_skip=self.settings.frame_skip,
         )
         self.metrics.capacity_budget.set(cap.budget)
-        self.metrics.capacity_sessions.set(cap.sessions_at_default_rates)
+        # read at each scrape: the estimate follows the batch sizes the sessions' calls show
+        self.metrics.capacity_sessions.set_function(lambda: cap.sessions_at_default_rates)
         log.info(
             "capacity: %d session(s) at %.0f Hz camera and %.1f chunks/s (%s; frame %.1f ms "
             "decode + %.1f ms vision, chunk %.1f ms; budget %.2f worker-s/s, %d worker(s)); "
