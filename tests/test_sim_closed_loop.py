@@ -18,7 +18,7 @@ pytest.importorskip("mujoco")
 
 from live_service import Uvicorn, default_or_tiny_bundle, free_port
 
-from client.sim.evaluate import run_policy_episode, stream_url
+from client.sim.evaluate import bundle_default_h, run_policy_episode, stream_url
 from client.sim.tasks import make_task
 
 RENDER = (48, 64)
@@ -126,9 +126,28 @@ def test_ht_sim_eval_reports_success_and_reward_per_setting(bundle, tmp_path, ca
         assert s["episodes"] == 1 and 0.0 <= s["success_rate"] <= 1.0
         assert len(s["success_ci95"]) == 2 and 0.0 <= s["mean_reward"] <= 1.0
     assert [e["setting"] for e in report["episodes"]] == ["train", "test"]
+    assert report["h"] == _manifest(bundle)["default_h"]  # no --h: the bundle's own
     assert all(e["metrics"]["executed"] > 5 for e in report["episodes"])
     printed = json.loads(capsys.readouterr().out)
     assert printed["per_setting"] == report["per_setting"]
+
+
+def _manifest(bundle: Path | None) -> dict:
+    from ht_service.bundle import DEFAULT_BUNDLE_DIR
+
+    return json.loads((Path(bundle or DEFAULT_BUNDLE_DIR) / "manifest.json").read_text())
+
+
+def test_default_h_comes_from_the_served_bundle_and_a_dead_server_is_named(bundle):
+    srv = Uvicorn(bundle, free_port()).start()
+    try:
+        manifest = _manifest(bundle)
+        assert bundle_default_h(srv.url) == manifest["default_h"]
+        assert bundle_default_h(srv.url.replace("http://", "ws://")) == manifest["default_h"]
+    finally:
+        srv.stop()
+    with pytest.raises(RuntimeError, match=r"could not read default_h from http://127\.0\.0\.1"):
+        bundle_default_h(srv.url, timeout_s=2.0)
 
 
 def test_client_sim_never_imports_torch():

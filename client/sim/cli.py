@@ -64,7 +64,10 @@ def register(subparsers) -> None:
     ev.add_argument("-n", type=_pos_int, default=20, help="episodes per setting")
     ev.add_argument("--settings", default="train,test", help="comma-separated: train,test")
     ev.add_argument("--seed", type=_nonneg_int, default=1000, help="first episode seed")
-    ev.add_argument("--h", type=_pos_int, default=2, help="actions executed per chunk")
+    ev.add_argument(
+        "--h", type=_pos_int, default=None,
+        help="actions executed per chunk (default: the served bundle's default_h)",
+    )  # fmt: skip
     ev.add_argument("--token", default=None, help="bearer token (or HT_TOKEN)")
     ev.add_argument("--render", type=_render_size, default=(480, 640), help="HxW")
     ev.add_argument("--out", type=Path, default=None, help="write the JSON report here")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import time
+import urllib.request
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,24 @@ def stream_url(server: str) -> str:
     if not url.endswith("/v1/stream"):
         url += "/v1/stream"
     return url
+
+
+def bundle_default_h(server: str, token: str | None = None, timeout_s: float = 10.0) -> int:
+    """The served bundle's own h (`default_h` of `GET /v1/model`): what an evaluation runs
+    unless told otherwise, so a bundle trained for another h is not run at a literal."""
+    url = stream_url(server).removesuffix("/v1/stream")
+    url = "http" + url[len("ws") :] + "/v1/model"
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    try:
+        with urllib.request.urlopen(
+            urllib.request.Request(url, headers=headers), timeout=timeout_s
+        ) as r:
+            h = json.loads(r.read())["default_h"]
+    except (OSError, ValueError, KeyError) as exc:
+        raise RuntimeError(f"could not read default_h from {url}: {exc}") from exc
+    if isinstance(h, bool) or not isinstance(h, int) or h < 1:
+        raise RuntimeError(f"{url}: default_h must be a positive int, got {h!r}")
+    return h
 
 
 def run_policy_episode(
@@ -180,14 +199,17 @@ def evaluate(
     *,
     seed: int = 1000,
     token: str | None = None,
-    h: int = 2,
+    h: int | None = None,
     out_dir: str | Path | None = None,
     duration_s: float | None = None,
     log=None,
     rerun_dir: str | Path | None = None,
 ) -> dict:
     """n closed-loop episodes per setting (seeds seed .. seed+n-1, the same hidden geometry in
-    each setting); returns a JSON-able report with the per-episode results."""
+    each setting); returns a JSON-able report with the per-episode results. `h` None: the
+    served bundle's `default_h`."""
+    if h is None:
+        h = bundle_default_h(server, token)
     results: list[EpisodeResult] = []
     for setting in settings:
         for k in range(n):
