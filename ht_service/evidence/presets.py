@@ -223,6 +223,7 @@ PRESETS: dict[str, Preset] = {
         seeds=(0, 1, 2, 3, 4),
         rollouts_per_seed=2,
         data_pcts=(50, 100),
+        ablation_tasks=("spatula",),  # the cheapest task to simulate: the ablations on one task
         ablation_rollouts_per_seed=4,
         threads=1,  # one core per process: scripts/evidence-cpu.sh runs two shards
     ),
