@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hostile_tools import hello
 
 from client import contract
 from ht_service import wire
@@ -21,14 +22,7 @@ from ht_service import wire
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_BUNDLE = ROOT / "ht_service/data/default_bundle"
 
-HELLO = {
-    "type": "hello",
-    "protocol": 1,
-    "audio_channels": 4,
-    "audio_rate_hz": 32000,
-    "audio_dtype": "int16",
-    "camera_rate_hz": 30.0,
-}
+HELLO = hello()  # the hostile suite's valid hello
 
 
 def _problem(model, data, context=None):

@@ -175,6 +175,12 @@ AVID_CPU_ARGS = (
     "--same-episode-negatives", "0.5", "--in-batch-weight", "1", "--retrieval-n", "100",
 )  # fmt: skip
 
+# compact's and cpu's training recipe: the tiny model for 4 epochs on every 10th control step,
+# BYOL-A 2 epochs on every 10th window, in-domain AVID 10 epochs (docs/evidence.md)
+CPU_RECIPE: dict[str, Any] = dict(
+    epochs=4, batch_size=32, patience=4, train_step_stride=10, byola_epochs=2,
+    byola_window_stride=10, avid_epochs=10, avid_args=AVID_CPU_ARGS,
+)  # fmt: skip
 
 PRESETS: dict[str, Preset] = {
     "smoke": Preset(
@@ -199,27 +205,13 @@ PRESETS: dict[str, Preset] = {
     "compact": Preset(
         name="compact",
         demos=dict(COMPACT_DEMOS),
-        epochs=4,
-        batch_size=32,
-        patience=4,
-        train_step_stride=10,
-        byola_epochs=2,
-        byola_window_stride=10,
-        avid_epochs=10,
-        avid_args=AVID_CPU_ARGS,
+        **CPU_RECIPE,
         rollouts_per_seed=7,
         ablation_rollouts_per_seed=10,
     ),
     "cpu": Preset(
         name="cpu",
-        epochs=4,
-        batch_size=32,
-        patience=4,
-        train_step_stride=10,
-        byola_epochs=2,
-        byola_window_stride=10,
-        avid_epochs=10,
-        avid_args=AVID_CPU_ARGS,
+        **CPU_RECIPE,
         seeds=(0, 1, 2, 3, 4),
         rollouts_per_seed=2,
         data_pcts=(50, 100),
