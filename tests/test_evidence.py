@@ -188,7 +188,7 @@ def test_plan_counts_shares_rollout_seeds_and_dedups_ablation_baselines(tmp_path
 
 def test_presets_are_consistent():
     smoke, compact, cpu, paper = (get_preset(n) for n in ("smoke", "compact", "cpu", "paper"))
-    assert compact.demos == {"spatula": 40, "spoon": 60}  # the paper's flipping / scooping
+    assert compact.demos == {"spatula": 40, "zipper": 50}  # the paper's flipping / zipping
     assert cpu.demos == paper.demos == {"spatula": 40, "spoon": 60, "zipper": 50}
     assert len(cpu.seeds) >= 5 and len(paper.seeds) >= 5  # the variance lives in the seeds
     assert paper.model_config == "paper" and paper.render == (480, 640)

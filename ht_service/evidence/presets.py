@@ -58,8 +58,9 @@ CONTROLS = ("shuffled", "no_contact")
 # The paper's demonstration counts: flipping 40, scooping 60, zipping 50, for the simulated
 # tasks patterned on them (docs/sim.md).
 PAPER_DEMOS = {"spatula": 40, "spoon": 60, "zipper": 50}
-# The compact preset keeps the two tasks its 90-minute budget was measured on.
-COMPACT_DEMOS = {"spatula": 40, "spoon": 60}
+# The compact preset: the two tasks cheapest to simulate (spoon's 24 grains cost twice a
+# spatula step), so the quick check stays within 90 minutes on 2 cores (docs/evidence.md).
+COMPACT_DEMOS = {"spatula": 40, "zipper": 50}
 
 
 @dataclass(frozen=True)
@@ -206,8 +207,11 @@ PRESETS: dict[str, Preset] = {
         name="compact",
         demos=dict(COMPACT_DEMOS),
         **CPU_RECIPE,
-        rollouts_per_seed=7,
-        ablation_rollouts_per_seed=10,
+        rollouts_per_seed=2,
+        data_pcts=(50, 100),
+        ablation_tasks=("spatula",),
+        ablation_rollouts_per_seed=4,
+        threads=1,  # scripts/evidence-cpu.sh --preset compact: two shards
     ),
     "cpu": Preset(
         name="cpu",
