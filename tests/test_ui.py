@@ -276,6 +276,14 @@ def _png_stats(png: bytes) -> tuple[float, np.ndarray]:
     return float(img.std()), img
 
 
+def _changed(png0: bytes, png1: bytes) -> float:
+    """Share of pixels that differ by more than 8 levels in some channel."""
+    img0, img1 = _png_stats(png0)[1], _png_stats(png1)[1]
+    if img0.shape != img1.shape:
+        return 1.0
+    return float(np.mean(np.any(np.abs(img0 - img1) > 8, axis=2)))
+
+
 @pytest.mark.slow
 def test_browser_draws_the_live_page(service, episode, tmp_path) -> None:
     found = _chromium()
@@ -321,10 +329,18 @@ def test_browser_draws_the_live_page(service, episode, tmp_path) -> None:
             wait.until(
                 lambda drv: int(drv.find_element(*body).get_attribute("data-chunks")) >= n0 + 5
             )
-            time.sleep(0.5)  # a poll or two after: the page has drawn the newer chunk
-            second = {
-                k: driver.find_element(By.ID, k).screenshot_as_png for k in ("spec", "actions")
-            }
+            # the page redraws as chunks arrive: take the second screenshots until both panels
+            # differ from the first (a loaded machine draws fewer chunks per second), 15 s at most
+            deadline = time.monotonic() + 15.0
+            while True:
+                time.sleep(0.5)  # a poll or two after: the page has drawn the newer chunk
+                second = {
+                    k: driver.find_element(By.ID, k).screenshot_as_png for k in ("spec", "actions")
+                }
+                if time.monotonic() > deadline or all(
+                    _changed(first[k], second[k]) > 0.005 for k in first
+                ):
+                    break
             page = driver.get_screenshot_as_png()
             warning = driver.find_element(By.ID, "warning")
             sessions = driver.find_elements(By.CSS_SELECTOR, "#sessions li.sel")
@@ -333,7 +349,7 @@ def test_browser_draws_the_live_page(service, episode, tmp_path) -> None:
             std1, img1 = _png_stats(second[k])
             assert std0 > 10 and std1 > 10, f"{k} looks blank (std {std0:.1f}, {std1:.1f})"
             assert img0.shape == img1.shape
-            changed = np.mean(np.any(np.abs(img0 - img1) > 8, axis=2))
+            changed = _changed(first[k], second[k])
             assert changed > 0.005, f"{k} did not change between screenshots ({changed:.4f})"
         assert sessions, "the streaming session is not selected in the list"
         assert warning.is_displayed() == (service[1].state.ht.default_bundle)
