@@ -270,6 +270,10 @@ def recorded_run(tmp_path) -> Path:
     pipe.stage_plan()
     for key in pipe.eval_keys():
         append_jsonl(out / "rollouts.jsonl", _record(key, *_outcome(key)))
+    for seed, loss in ((0, 0.1), (1, 0.3)):  # two trained models' records
+        run = out / "runs" / "spatula" / f"scratch-d100-s{seed}"
+        run.mkdir(parents=True)
+        (run / "training.json").write_text(json.dumps({"best_val_loss": loss}))
     (out / "tsne").mkdir()
     (out / "tsne" / "spatula.png").write_bytes(_tiny_png())
     append_jsonl(out / "timings.jsonl", {"stage": "train", "name": "x", "wall_s": 12.0})
@@ -368,6 +372,9 @@ def test_report_tables_from_recorded_rollouts(recorded_run, tmp_path):
     assert cell_["n"] == 6 and cell_["successes"] == 5 and cell_["seeds"] == 2
     assert summary["primary"]["diff"] == pytest.approx(2 / 3)
     assert {c["control"] for c in summary["controls"]} == {"shuffled", "no_contact"}
+    assert "| scratch | 0.2000 ± 0.1414 (2) |" in md  # offline: the mean of two seeds
+    assert "| vision_only | - |" in md
+    assert summary["val_loss"] == {"spatula/scratch": [0.1, 0.3]}
     assert "not evidence" not in md  # only the smoke preset carries the warning
 
 

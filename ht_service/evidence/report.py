@@ -296,6 +296,44 @@ def _pretraining_section(run: dict[str, Any], assets: Path, summary: dict[str, A
     return out
 
 
+def _training_section(run: dict[str, Any], variants: Sequence[str], summary: dict) -> list[str]:
+    """Each variant's best validation loss (the behaviour-cloning loss on held-out
+    demonstration steps, `training.json`), mean ± std over training seeds, per task: what the
+    models learned offline, beside what they did in closed loop."""
+    recs: dict[tuple[str, str], list[float]] = defaultdict(list)
+    for task in run["plan"]["tasks"]:
+        for v in variants:
+            for path in sorted((run["out"] / "runs" / task).glob(f"{v}-d100-s*/training.json")):
+                loss = json.loads(path.read_text()).get("best_val_loss")
+                if loss is not None:
+                    recs[(task, v)].append(float(loss))
+    if not recs:
+        return []
+    summary["val_loss"] = {f"{t}/{v}": ls for (t, v), ls in recs.items()}
+    tasks = [t for t in run["plan"]["tasks"] if any(k[0] == t for k in recs)]
+    rows = []
+    for v in variants:
+        row = [v]
+        for t in tasks:
+            ls = recs.get((t, v))
+            if not ls:
+                row.append("-")
+                continue
+            m, sd = mean_std(ls)
+            row.append(f"{m:.4f} ± {sd:.4f} ({len(ls)})")
+        rows.append(row)
+    return [
+        "## Offline: validation loss",
+        "",
+        "The best validation loss of each model (behaviour cloning on held-out demonstration "
+        "steps, the trainer's own split), mean ± std over training seeds (count): what the "
+        "variants learned offline, beside what they did in closed loop above.",
+        "",
+        _md_table(["variant", *tasks], rows),
+        "",
+    ]
+
+
 def _contrast_sections(
     run: dict[str, Any],
     main: list[dict[str, Any]],
@@ -777,6 +815,7 @@ def write_report(
         lines += [f"![success]({rel}/success.png)", "", f"![reward]({rel}/reward.png)", ""]
 
     lines += _pretraining_section(run, assets, summary)
+    lines += _training_section(run, variants, summary)
 
     lines.append("## The paper's Table I beside it")
     lines.append("")
