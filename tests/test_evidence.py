@@ -270,6 +270,9 @@ def recorded_run(tmp_path) -> Path:
     pipe.stage_plan()
     for key in pipe.eval_keys():
         append_jsonl(out / "rollouts.jsonl", _record(key, *_outcome(key)))
+    # the same key run twice (two processes over one folder): the report counts the first
+    first = pipe.eval_keys()[0]
+    append_jsonl(out / "rollouts.jsonl", _record(first, not _outcome(first)[0], 0.0))
     for seed, loss in ((0, 0.1), (1, 0.3)):  # two trained models' records
         run = out / "runs" / "spatula" / f"scratch-d100-s{seed}"
         run.mkdir(parents=True)

@@ -26,7 +26,14 @@ from ht_service.evidence.analysis import (
     primary_contrast,
     secondary_contrasts,
 )
-from ht_service.evidence.pipeline import BRACKETS, FAILURES, ROLLOUTS, TIMINGS, read_jsonl
+from ht_service.evidence.pipeline import (
+    BRACKETS,
+    FAILURES,
+    ROLLOUTS,
+    TIMINGS,
+    EvalKey,
+    read_jsonl,
+)
 from ht_service.evidence.plots import plot_ablations, plot_main
 from ht_service.evidence.stats import holm as holm_adjust
 from ht_service.evidence.stats import mean_std, paired_difference, seed_spread, wilson_interval
@@ -115,14 +122,35 @@ def load_run(out: str | Path) -> dict[str, Any]:
     if not plan_path.is_file():
         raise FileNotFoundError(f"{o} is not an evidence run folder (no plan.json)")
     plan = json.loads(plan_path.read_text())
+    rollouts = _first_per_key(
+        (r for r in read_jsonl(o / ROLLOUTS) if "task" in r and "success" in r),
+        lambda r: EvalKey.from_record(r),
+    )
+    brackets = _first_per_key(
+        (r for r in read_jsonl(o / BRACKETS) if "bracket" in r and "success" in r),
+        lambda r: (r["task"], r["setting"], r["bracket"], r["rollout_seed"]),
+    )
     return {
         "out": o,
         "plan": plan,
-        "rollouts": [r for r in read_jsonl(o / ROLLOUTS) if "task" in r and "success" in r],
+        "rollouts": rollouts,
         "timings": read_jsonl(o / TIMINGS),
         "failures": read_jsonl(o / FAILURES),
-        "brackets": [r for r in read_jsonl(o / BRACKETS) if "bracket" in r and "success" in r],
+        "brackets": brackets,
     }
+
+
+def _first_per_key(records: Iterable[dict[str, Any]], key: Any) -> list[dict[str, Any]]:
+    """One record per key, the first: an item two processes ran (an interrupted and resumed
+    run, shards started over the same folder) counts once."""
+    seen: set[Any] = set()
+    out = []
+    for r in records:
+        k = key(r)
+        if k not in seen:
+            seen.add(k)
+            out.append(r)
+    return out
 
 
 def _eval_seed(preset: dict[str, Any], seed: int, k: int) -> int:
